@@ -1,0 +1,13 @@
+"""Test-session set-up: 8 simulated CPU devices for the sharding tests, quiet TensorFlow.
+
+Set before JAX or TensorFlow is imported anywhere, so every test sees the same platform.
+"""
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
