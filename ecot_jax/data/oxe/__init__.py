@@ -1,0 +1,1 @@
+"""Open X-Embodiment dataset registry (`specs.OXE_DATASETS`) and per-dataset standardisations."""

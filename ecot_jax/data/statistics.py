@@ -1,0 +1,122 @@
+"""Dataset statistics: computed once over every standardised transition of a dataset, then
+cached as JSON keyed by a hash of the dataset build and its standardisation.
+
+Format (OpenVLA `norm_stats`, python lists / ints):
+    {"action": {"mean", "std", "max", "min", "q01", "q99"}, "proprio": {...},
+     "num_transitions": int, "num_trajectories": int}
+(`make_trajectory_dataset` adds `action["mask"]` from the dataset spec after loading.)
+
+    >>> key = statistics_hash(["bridge_orig", "1.0.0", "..."])
+    >>> path = statistics_cache_path("/data/bridge_orig/1.0.0", key)   # .../dataset_statistics_<key>.json
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import tempfile
+from typing import Iterable
+
+import numpy as np
+from tqdm import tqdm
+
+log = logging.getLogger(__name__)
+
+FALLBACK_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "ecot_jax", "dataset_statistics")
+
+
+def statistics_hash(dependencies: Iterable[str]) -> str:
+    joined = "\x1f".join(dependencies)  # unit separator: no two lists join to the same string
+    return hashlib.sha256(joined.encode("utf-8")).hexdigest()
+
+
+def statistics_cache_path(cache_dir: str, key: str) -> str:
+    return os.path.join(cache_dir, f"dataset_statistics_{key}.json")
+
+
+def _summary(values: np.ndarray) -> dict:
+    return {
+        "mean": values.mean(0).tolist(),
+        "std": values.std(0).tolist(),
+        "max": values.max(0).tolist(),
+        "min": values.min(0).tolist(),
+        "q01": np.quantile(values, 0.01, axis=0).tolist(),
+        "q99": np.quantile(values, 0.99, axis=0).tolist(),
+    }
+
+
+def compute_dataset_statistics(trajectories, *, description: str = "statistics") -> dict:
+    """trajectories: tf.data.Dataset of restructured trajectories (`action: f32[T, A]`,
+    `observation/proprio: f32[T, P]`), iterated once with a progress bar."""
+    import tensorflow as tf
+
+    arrays = trajectories.map(
+        lambda traj: {"action": traj["action"], "proprio": traj["observation"]["proprio"]},
+        num_parallel_calls=tf.data.AUTOTUNE,
+    )
+    total = int(arrays.cardinality().numpy())
+    if total == tf.data.INFINITE_CARDINALITY:
+        raise ValueError(f"{description}: cannot compute statistics over an infinite (repeated) dataset")
+    actions, proprios = [], []
+    for traj in tqdm(arrays.as_numpy_iterator(), total=total if total >= 0 else None, desc=description, unit="traj"):
+        actions.append(traj["action"])
+        proprios.append(traj["proprio"])
+    if not actions:
+        raise ValueError(f"{description}: the dataset has no trajectories; statistics need at least one transition")
+    action = np.concatenate(actions).astype(np.float32)
+    proprio = np.concatenate(proprios).astype(np.float32)
+    if len(action) == 0:
+        raise ValueError(f"{description}: every trajectory is empty after standardisation")
+    if proprio.shape[-1] == 0:  # a dataset without proprio still gets a well-formed entry
+        proprio = np.zeros_like(action)
+    return {
+        "action": _summary(action),
+        "proprio": _summary(proprio),
+        "num_transitions": int(len(action)),
+        "num_trajectories": int(len(actions)),
+    }
+
+
+def write_statistics_atomically(path: str, statistics: dict) -> None:
+    directory = os.path.dirname(path)
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".dataset_statistics_", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(statistics, f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _read(path: str) -> dict:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"Cannot read cached dataset statistics {path}: {err}. Delete the file to recompute.") from err
+
+
+def load_or_compute_statistics(trajectories_fn, *, key: str, cache_dir: str, description: str) -> dict:
+    """Returns the cached statistics for `key` in `cache_dir` (or the user fallback cache);
+    otherwise builds the dataset with `trajectories_fn()`, computes and caches them.
+
+    `cache_dir` is tried first for writing; if it is read-only the fallback cache is used."""
+    candidates = [statistics_cache_path(cache_dir, key), statistics_cache_path(FALLBACK_CACHE_DIR, key)]
+    for path in candidates:
+        if os.path.exists(path):
+            log.info("Loading dataset statistics from %s", path)
+            return _read(path)
+    statistics = compute_dataset_statistics(trajectories_fn(), description=description)
+    for path in candidates:
+        try:
+            write_statistics_atomically(path, statistics)
+            log.info("Wrote dataset statistics to %s", path)
+            break
+        except OSError as err:
+            log.warning("Could not write dataset statistics to %s (%s)", path, err)
+    return statistics
