@@ -1,0 +1,212 @@
+"""Llama decoder (Llama-2 as in Hugging Face `LlamaForCausalLM`), full-sequence or against a KV cache.
+
+Owns: RMSNorm (fp32, eps 1e-5), rotary embeddings in Hugging Face's rotate-half layout, grouped-
+query attention (`num_kv_heads`; fp32 logits and softmax), SwiGLU MLP, untied `lm_head`, and
+the KV-cache write/read inside the scanned layers.
+
+Inputs are embeddings, so the VLA can splice patch tokens in; `valid` marks real tokens (pads are
+masked out as keys) and `positions` are the rotary position ids.
+
+>>> llm = Llama(cfg.llm)
+>>> embeds = llm.apply({"params": p}, tokens, method=Llama.embed)           # [B, S, D]
+>>> logits, _ = llm.apply({"params": p}, embeds, positions, valid)         # f32[B, S, V]
+>>> logits, cache = llm.apply({"params": p}, embeds, positions, valid, init_cache(cfg.llm, B, 128, "float32"))
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from ecot_jax.models.configs import LlamaConfig
+from ecot_jax.models.kv_cache import KVCache
+from ecot_jax.models.stacking import resolve_dtype, stacked_layers
+
+
+def init_cache(cfg: LlamaConfig, batch: int, size: int, dtype) -> KVCache:
+    """An empty cache of `size` slots for `cfg`, stored in `dtype` (the compute dtype)."""
+    return KVCache.empty(cfg.depth, batch, size, cfg.num_kv_heads, cfg.head_dim, resolve_dtype(dtype))
+
+
+def rope_tables(positions, head_dim: int, theta: float):
+    """`positions: int[B, S]` -> `(cos, sin): f32[B, S, head_dim]`, halves repeated (rotate-half layout)."""
+    inv_freq = 1.0 / (theta ** (jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim))
+    freqs = positions.astype(jnp.float32)[..., None] * inv_freq
+    angles = jnp.concatenate([freqs, freqs], axis=-1)
+    return jnp.cos(angles), jnp.sin(angles)
+
+
+def apply_rope(x, cos, sin):
+    """`x: [B, S, H, hd]` rotated as `x * cos + rotate_half(x) * sin`, with rotate_half(x) = [-x2, x1]."""
+    x32 = x.astype(jnp.float32)
+    x1, x2 = jnp.split(x32, 2, axis=-1)
+    rotated = jnp.concatenate([-x2, x1], axis=-1)
+    return (x32 * cos[:, :, None, :] + rotated * sin[:, :, None, :]).astype(x.dtype)
+
+
+class RMSNorm(nn.Module):
+    """`scale * x / sqrt(mean(x^2) + eps)`, the statistics in fp32 (like Hugging Face's LlamaRMSNorm)."""
+
+    eps: float
+    dtype: Any
+    param_dtype: Any
+
+    @nn.compact
+    def __call__(self, x):
+        scale = self.param("scale", nn.initializers.ones, (x.shape[-1],), self.param_dtype)
+        x32 = x.astype(jnp.float32)
+        normed = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + self.eps)
+        return scale.astype(self.dtype) * normed.astype(self.dtype)
+
+
+class LlamaAttention(nn.Module):
+    cfg: LlamaConfig
+    dtype: Any
+    param_dtype: Any
+
+    @nn.compact
+    def __call__(self, x, cos, sin, mask, cache_kv, layer, cache_index):
+        """x: [B, S, D]; mask: bool[B, S, K] over the K keys (the S new ones, or the C cache slots);
+        cache_kv: every layer's (k, v) [L, B, C, KV, hd] or None; layer: int32[] index of this layer.
+        Returns (out [B, S, D], cache_kv with this layer's new keys written at slot cache_index)."""
+        cfg = self.cfg
+        batch, length, _ = x.shape
+        heads, kv_heads, head_dim = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+
+        def dense(features, name):
+            return nn.Dense(features, use_bias=False, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
+
+        q = dense(heads * head_dim, "q_proj")(x).reshape(batch, length, heads, head_dim)
+        k = dense(kv_heads * head_dim, "k_proj")(x).reshape(batch, length, kv_heads, head_dim)
+        v = dense(kv_heads * head_dim, "v_proj")(x).reshape(batch, length, kv_heads, head_dim)
+        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+
+        if cache_kv is None:
+            keys, values = k, v
+        else:
+            # Write only the new tokens into the full [L, ...] buffer (in place inside the scan
+            # carry), then read this layer's slots back for attention.
+            cache_k, cache_v = cache_kv
+            start = (layer, 0, cache_index, 0, 0)
+            cache_k = jax.lax.dynamic_update_slice(cache_k, k.astype(cache_k.dtype)[None], start)
+            cache_v = jax.lax.dynamic_update_slice(cache_v, v.astype(cache_v.dtype)[None], start)
+            keys = jax.lax.dynamic_index_in_dim(cache_k, layer, axis=0, keepdims=False)
+            values = jax.lax.dynamic_index_in_dim(cache_v, layer, axis=0, keepdims=False)
+            cache_kv = (cache_k, cache_v)
+
+        # GQA: query head h uses kv head h // group (Hugging Face's repeat_kv order).
+        group = heads // kv_heads
+        q = q.reshape(batch, length, kv_heads, group, head_dim)
+        logits = jnp.einsum("bqngd,bcnd->bngqc", q, keys.astype(self.dtype), preferred_element_type=jnp.float32)
+        logits = logits * head_dim**-0.5
+        # A finite fill keeps fully masked rows (pad queries) finite instead of NaN.
+        logits = jnp.where(mask[:, None, None, :, :], logits, jnp.finfo(jnp.float32).min)
+        probs = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
+        out = jnp.einsum("bngqc,bcnd->bqngd", probs, values.astype(self.dtype)).reshape(batch, length, heads * head_dim)
+        return dense(cfg.width, "o_proj")(out), cache_kv
+
+
+class LlamaMlp(nn.Module):
+    """SwiGLU: `down(silu(gate(x)) * up(x))`."""
+
+    cfg: LlamaConfig
+    dtype: Any
+    param_dtype: Any
+
+    @nn.compact
+    def __call__(self, x):
+        def dense(features, name):
+            return nn.Dense(features, use_bias=False, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
+
+        gate = dense(self.cfg.mlp_dim, "gate_proj")(x)
+        up = dense(self.cfg.mlp_dim, "up_proj")(x)
+        return dense(self.cfg.width, "down_proj")(nn.silu(gate) * up)
+
+
+class LlamaLayer(nn.Module):
+    cfg: LlamaConfig
+    dtype: Any
+    param_dtype: Any
+
+    @nn.compact
+    def __call__(self, carry, cos, sin, mask, cache_index):
+        """carry = (x [B, S, D], cache_kv (k, v) [L, B, C, KV, hd] or None, layer int32[])."""
+        x, cache_kv, layer = carry
+        cfg, dt, pdt = self.cfg, self.dtype, self.param_dtype
+        h = RMSNorm(cfg.norm_eps, dt, pdt, name="input_layernorm")(x)
+        h, cache_kv = LlamaAttention(cfg, dt, pdt, name="self_attn")(h, cos, sin, mask, cache_kv, layer, cache_index)
+        x = x + h
+        x = x + LlamaMlp(cfg, dt, pdt, name="mlp")(RMSNorm(cfg.norm_eps, dt, pdt, name="post_attention_layernorm")(x))
+        return (x, cache_kv, layer + 1), None
+
+
+class Llama(nn.Module):
+    """`(embeds [B, S, D], positions int32[B, S], valid bool[B, S], cache=None) -> (logits f32[B, S, V], cache)`.
+
+    Without a cache: causal attention among the S tokens. With a cache: the S tokens are written
+    into slots [cache.index, cache.index + S) and attend causally to every valid slot before them;
+    the returned cache has `index += S` and `position += valid.sum(1)`.
+    """
+
+    config: LlamaConfig
+    dtype: Any = "float32"
+    param_dtype: Any = "float32"
+    remat_policy: str = "none"
+
+    def setup(self):
+        cfg = self.config
+        dtype, param_dtype = resolve_dtype(self.dtype), resolve_dtype(self.param_dtype)
+        self._dtype = dtype
+        self.embed_tokens = nn.Embed(cfg.vocab_size, cfg.width, dtype=dtype, param_dtype=param_dtype)
+        Layers = stacked_layers(LlamaLayer, cfg.depth, self.remat_policy,
+                                in_axes=(nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast))
+        self.layers = Layers(cfg, dtype, param_dtype)
+        self.norm = RMSNorm(cfg.norm_eps, dtype, param_dtype)
+        self.lm_head = nn.Dense(cfg.vocab_size, use_bias=False, dtype=dtype, param_dtype=param_dtype)
+
+    def embed(self, tokens):
+        """`tokens: int32[B, S]` -> `[B, S, D]` in the compute dtype."""
+        return self.embed_tokens(tokens)
+
+    def hidden_states(self, embeds, positions, valid, cache: KVCache | None = None):
+        """The final-norm hidden states `[B, S, D]` and the updated cache (None without one)."""
+        batch, length = valid.shape
+        cos, sin = rope_tables(positions, self.config.head_dim, self.config.rope_theta)
+        if cache is None:
+            key_valid, query_slots, layer_cache, cache_index = valid, jnp.arange(length), None, None
+        else:
+            if length > cache.size:
+                raise ValueError(f"Llama: {length} new tokens do not fit a KV cache of {cache.size} slots")
+            key_valid = jax.lax.dynamic_update_slice(cache.valid, valid.astype(bool), (0, cache.index))
+            query_slots = cache.index + jnp.arange(length)
+            layer_cache, cache_index = (cache.k, cache.v), cache.index
+        key_slots = jnp.arange(key_valid.shape[1])
+        mask = key_valid[:, None, :] & (key_slots[None, None, :] <= query_slots[None, :, None])
+
+        # The cache rides in the scan carry, so each layer writes only its new slots in place.
+        carry = (embeds.astype(self._dtype), layer_cache, jnp.zeros((), jnp.int32))
+        (x, new_kv, _), _ = self.layers(carry, cos, sin, mask, cache_index)
+        x = self.norm(x)
+        if cache is None:
+            return x, None
+        new_cache = KVCache(
+            k=new_kv[0],
+            v=new_kv[1],
+            valid=key_valid,
+            position=cache.position + valid.sum(axis=1).astype(jnp.int32),
+            index=cache.index + length,
+        )
+        return x, new_cache
+
+    def lm_logits(self, hidden):
+        """`[..., D]` hidden states -> f32 logits `[..., V]`."""
+        return self.lm_head(hidden).astype(jnp.float32)
+
+    def __call__(self, embeds, positions, valid, cache: KVCache | None = None):
+        if self.is_initializing():
+            self.embed(jnp.zeros((1, 1), jnp.int32))  # create the embedding table too
+        hidden, cache = self.hidden_states(embeds, positions, valid, cache)
+        return self.lm_logits(hidden), cache

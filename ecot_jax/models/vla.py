@@ -1,0 +1,121 @@
+"""The OpenVLA / Prismatic VLA: vision towers -> projector -> patch tokens spliced after BOS -> Llama.
+
+Owns the sequence layout `[BOS][P patch tokens][tokens[:, 1:]]` (S = T + P), the attention
+validity of each slot (pads and the patch slots of text-only rows are invalid), the position ids
+`cumsum(valid) - 1` (so invalid slots never shift positions), and the four entry points:
+full logits, text-only logits (training), prefill and one-token decode against a KV cache.
+
+Patches go right after the first real token of each row, so left-padded prompts
+(`[pad, pad, BOS, t1, ...]`) become `[pad, pad, BOS, patches, t1, ...]` and every row's last
+prompt token sits in the last slot; with no left padding this is exactly OpenVLA's layout.
+
+>>> model = VLA(get_model_config("tiny"))
+>>> params = model.init(rng, tokens, images)["params"]               # tokens: int32[B, T]
+>>> logits, patch_mask = model.apply({"params": params}, tokens, images)   # f32[B, T + 256, V]
+>>> last, cache = model.apply({"params": params}, tokens, images, has_image, token_mask,
+...                           cache_size=512, method=VLA.prefill)
+>>> logits, cache = model.apply({"params": params}, last.argmax(-1), cache, method=VLA.decode_step)
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from ecot_jax.models.configs import VLAConfig
+from ecot_jax.models.kv_cache import KVCache
+from ecot_jax.models.llama import Llama, init_cache
+from ecot_jax.models.projector import Projector
+from ecot_jax.models.vit import ViT
+
+
+class VLA(nn.Module):
+    config: VLAConfig
+
+    def setup(self):
+        cfg = self.config
+        common = dict(dtype=cfg.dtype, param_dtype=cfg.param_dtype, remat_policy=cfg.remat_policy)
+        if cfg.dino is not None:
+            self.dino = ViT(cfg.dino, **common)
+        if cfg.siglip is not None:
+            self.siglip = ViT(cfg.siglip, **common)
+        self.projector = Projector(cfg.llm.width, fused=len(cfg.towers) == 2, dtype=cfg.dtype, param_dtype=cfg.param_dtype)
+        self.llm = Llama(cfg.llm, **common)
+
+    # ----------------------------------------------------------------------------------------
+    def patch_embeddings(self, images):
+        """`images: uint8[B, H, W, 3]` -> projected patch tokens `[B, P, D]` (DINOv2 then SigLIP channels)."""
+        features = []
+        if self.config.dino is not None:
+            features.append(self.dino(images))
+        if self.config.siglip is not None:
+            features.append(self.siglip(images))
+        return self.projector(jnp.concatenate(features, axis=-1))
+
+    def _sequence(self, tokens, images, has_image, token_mask):
+        """Embeddings `[B, S, D]`, `valid`, `positions`, `patch_mask` `[B, S]` and the text slots `[B, T]`."""
+        batch, length = tokens.shape
+        num_patches = self.config.num_patches
+        if has_image is None:
+            has_image = jnp.ones((batch,), bool)
+        if token_mask is None:
+            token_mask = jnp.ones((batch, length), bool)
+        if images.shape[0] != batch or has_image.shape != (batch,) or token_mask.shape != (batch, length):
+            raise ValueError(f"VLA: batch shapes disagree: tokens {tokens.shape}, images {images.shape}, "
+                             f"has_image {has_image.shape}, token_mask {token_mask.shape}")
+        token_mask, has_image = token_mask.astype(bool), has_image.astype(bool)
+
+        # Source of every slot in concat([text (T), patches (P)]): text up to the BOS slot, then
+        # the P patches, then the rest of the text.
+        bos_slot = jnp.argmax(token_mask, axis=1)[:, None]  # first real token; 0 for an all-pad row
+        slots = jnp.arange(length + num_patches)[None, :]
+        is_patch = (slots > bos_slot) & (slots <= bos_slot + num_patches)
+        source = jnp.where(slots <= bos_slot, slots, jnp.where(is_patch, length + slots - bos_slot - 1, slots - num_patches))
+
+        text_embeds = self.llm.embed(tokens)
+        patch_embeds = self.patch_embeddings(images).astype(text_embeds.dtype)
+        pieces = jnp.concatenate([text_embeds, patch_embeds], axis=1)
+        embeds = jnp.take_along_axis(pieces, source[:, :, None], axis=1)
+        valid_pieces = jnp.concatenate([token_mask, jnp.broadcast_to(has_image[:, None], (batch, num_patches))], axis=1)
+        valid = jnp.take_along_axis(valid_pieces, source, axis=1)
+        positions = jnp.maximum(jnp.cumsum(valid, axis=1, dtype=jnp.int32) - 1, 0)
+
+        text = jnp.arange(length)[None, :]
+        text_slots = jnp.where(text <= bos_slot, text, text + num_patches)
+        return embeds, valid, positions, is_patch, text_slots
+
+    # ----------------------------------------------------------------------------------------
+    def __call__(self, tokens, images, has_image=None, token_mask=None):
+        """-> (logits f32[B, S, V], patch_mask bool[B, S])."""
+        embeds, valid, positions, patch_mask, _ = self._sequence(tokens, images, has_image, token_mask)
+        hidden, _ = self.llm.hidden_states(embeds, positions, valid)
+        return self.llm.lm_logits(hidden), patch_mask
+
+    def text_logits(self, tokens, images, has_image=None, token_mask=None):
+        """-> logits f32[B, T, V] at the text slots only (the lm_head never sees the patches)."""
+        embeds, valid, positions, _, text_slots = self._sequence(tokens, images, has_image, token_mask)
+        hidden, _ = self.llm.hidden_states(embeds, positions, valid)
+        hidden = jnp.take_along_axis(hidden, text_slots[:, :, None], axis=1)
+        return self.llm.lm_logits(hidden)
+
+    def prefill(self, tokens, images, has_image=None, token_mask=None, *, cache_size: int):
+        """Runs the prompt into a fresh `cache_size`-slot cache -> (logits f32[B, V] of each row's
+        last real token, cache). Meant for left-padded prompts; right pads are masked too."""
+        batch, length = tokens.shape[0], tokens.shape[1] + self.config.num_patches
+        if cache_size < length:
+            raise ValueError(f"VLA.prefill: cache_size {cache_size} < prompt length {length} (T + {self.config.num_patches} patches)")
+        embeds, valid, positions, _, _ = self._sequence(tokens, images, has_image, token_mask)
+        cache = init_cache(self.config.llm, batch, cache_size, self.config.dtype)
+        hidden, cache = self.llm.hidden_states(embeds, positions, valid, cache)
+        last_slot = length - 1 - jnp.argmax(valid[:, ::-1], axis=1)
+        last_hidden = jnp.take_along_axis(hidden, last_slot[:, None, None], axis=1)[:, 0]
+        return self.llm.lm_logits(last_hidden), cache
+
+    def decode_step(self, next_token, cache: KVCache):
+        """Appends `next_token: int32[B]` (one per row, at slot `cache.index`) -> (logits f32[B, V], cache).
+
+        The caller keeps `cache.index < cache.size`: past the end, XLA clamps the write to the last slot."""
+        embeds = self.llm.embed(next_token[:, None])
+        valid = jnp.ones(next_token.shape + (1,), bool)
+        hidden, cache = self.llm.hidden_states(embeds, cache.position[:, None], valid, cache)
+        return self.llm.lm_logits(hidden[:, 0]), cache
