@@ -1,0 +1,237 @@
+"""Generates one complete synthetic world into a directory (see `ensure_synthetic` for the
+idempotent, atomic entry point). Owns the camera rigs of each dataset, the random streams and
+the layout (docs/interfaces.md section 4):
+
+    tfds/bridge_orig/1.0.0/  tfds/fractal20220817_data/0.1.0/  tfds/taco_play/0.1.0/
+    embodied_features_bridge.json   vlm/llava_synthetic.json   vlm/images/   tokenizer/
+    manifest.json   (seed, sizes, splits; written last)
+
+Every dataset draws from its own stream spawned from the seed, so the world is a deterministic
+function of (seed, sizes) and resizing one dataset leaves the others unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from typing import Callable
+
+import numpy as np
+import tensorflow_datasets as tfds
+from tqdm.auto import tqdm
+
+from ecot_jax.data.synthetic import schemas
+from ecot_jax.data.synthetic.episodes import Episode, script_pick_and_place
+from ecot_jax.data.synthetic.layout import (DATASET_VERSIONS, EPISODES_PER_FILE, GENERATOR_VERSION,
+                                            MANIFEST, WorldSize, resolve_size)
+from ecot_jax.data.synthetic.reasoning import chain_corpus, episode_record
+from ecot_jax.data.synthetic.render import render_view, visible_boxes
+from ecot_jax.data.synthetic.rlds_writer import write_tfds
+from ecot_jax.data.synthetic.vlm import row_texts, vlm_rows
+from ecot_jax.data.synthetic.world import Camera, jittered_camera, look_at_camera, sample_scene
+
+
+def _tokenizer_corpus(records: dict, instructions: list[str], vlm_texts: list[str]) -> list[str]:
+    """What the tiny tokenizer learns from: the chains and prompts exactly as training will
+    format them (so tags and templates become whole pieces), plus the VLM text."""
+    from ecot_jax.text.chains import build_chain
+    from ecot_jax.text.prompts import PROMPT_STYLES, PromptBuilder, robot_question
+
+    texts = list(vlm_texts)
+    for episodes in records.values():
+        for record in episodes.values():
+            texts += chain_corpus(record)
+            for step, reasoning in record["reasoning"].items():
+                texts.append(build_chain(reasoning, record["features"], int(step)) + " ACTION:")
+    for instruction in instructions:
+        for style in PROMPT_STYLES:
+            builder = PromptBuilder(style)
+            builder.add_turn("human", robot_question(instruction))
+            texts.append(builder.get_prompt())
+    return texts + [str(i) for i in range(256)]
+
+
+# Camera rigs: a fixed nominal pose per dataset, jittered per episode.
+def bridge_main_camera(rng) -> Camera:
+    return jittered_camera(rng, (-0.05, 0.0, 0.45), (0.36, 0.0, 0.05), 250.0, schemas.BRIDGE_IMAGE)
+
+
+def bridge_side_camera(rng) -> Camera:
+    return jittered_camera(rng, (0.36, 0.48, 0.34), (0.36, 0.0, 0.02), 230.0, schemas.BRIDGE_IMAGE)
+
+
+def fractal_camera(rng) -> Camera:
+    return jittered_camera(rng, (-0.07, 0.0, 0.48), (0.36, 0.0, 0.05), 260.0, schemas.FRACTAL_IMAGE)
+
+
+def taco_static_camera(rng) -> Camera:
+    return jittered_camera(rng, (0.80, -0.05, 0.42), (0.36, 0.0, 0.0), 140.0, schemas.TACO_STATIC)
+
+
+def taco_wrist_camera(episode: Episode, step: int) -> Camera:
+    """Rides on the wrist, behind and above the fingers, looking down past them."""
+    x, y, z, _, _, yaw, _ = (float(v) for v in episode.states[step])
+    c, s = math.cos(yaw), math.sin(yaw)
+    eye = (x - 0.05 * c, y - 0.05 * s, z + 0.10)
+    target = (x + 0.06 * c, y + 0.06 * s, z - 0.06)
+    return look_at_camera(eye, target, 55.0, schemas.TACO_GRIPPER)
+
+
+def _camera_rng(seed: int, dataset: str, index: int) -> np.random.Generator:
+    """Per-episode camera jitter, independent of the order TFDS consumes the examples in."""
+    code = {"bridge_orig": 1, "fractal20220817_data": 2, "taco_play": 3, "vlm": 4}[dataset]
+    return np.random.default_rng([seed, code, index])
+
+
+def _split_counts(total: int, held_out: str) -> dict[str, int]:
+    held = max(1, total // 8) if total >= 3 else 0
+    return {"train": total - held, held_out: held} if held else {"train": total}
+
+
+def _episodes(rng, count: int) -> list[Episode]:
+    episodes = []
+    for _ in range(count):
+        episodes.append(script_pick_and_place(rng, sample_scene(rng)))
+    return episodes
+
+
+def _bridge_examples(seed, episodes, first_index: int, records: dict, texts: list, tick):
+    for offset, episode in enumerate(episodes):
+        index = first_index + offset
+        rng = _camera_rng(seed, "bridge_orig", index)
+        main, side = bridge_main_camera(rng), bridge_side_camera(rng)
+        image_0, image_1, boxes = [], [], []
+        for t in range(episode.num_steps):
+            objects, gripper = episode.objects_at(t), episode.gripper_at(t)
+            view = render_view(main, objects, gripper, labels=True)
+            image_0.append(view.image)
+            boxes.append(visible_boxes(view.labels, view.silhouette_area, objects))
+            image_1.append(render_view(side, objects, gripper).image)
+        file_path = f"/synthetic/bridge/scene_{index // EPISODES_PER_FILE:04d}.npy"
+        episode_id = index % EPISODES_PER_FILE
+        record = episode_record(episode, file_path=file_path, episode_id=episode_id,
+                                gripper_pixels=main.project(episode.states[:, :3]),
+                                bboxes=boxes, caption=episode.scene.describe())
+        records.setdefault(file_path, {})[str(episode_id)] = record
+        texts.append(episode.instruction)
+        tick()
+        yield schemas.bridge_example(episode, np.stack(image_0), np.stack(image_1),
+                                     file_path=file_path, episode_id=episode_id)
+
+
+def _fractal_examples(seed, episodes, texts: list, tick):
+    for index, episode in enumerate(episodes):
+        camera = fractal_camera(_camera_rng(seed, "fractal20220817_data", index))
+        images = np.stack([render_view(camera, episode.objects_at(t), episode.gripper_at(t)).image
+                           for t in range(episode.num_steps)])
+        texts.append(schemas.fractal_instruction(episode))
+        tick()
+        yield schemas.fractal_example(episode, images)
+
+
+def _taco_examples(seed, episodes, first_index: int, texts: list, tick):
+    for offset, episode in enumerate(episodes):
+        static = taco_static_camera(_camera_rng(seed, "taco_play", first_index + offset))
+        rgb_static, depth_static, rgb_wrist, depth_wrist = [], [], [], []
+        for t in range(episode.num_steps):
+            objects = episode.objects_at(t)
+            view = render_view(static, objects, episode.gripper_at(t), depth=True)
+            wrist = render_view(taco_wrist_camera(episode, t), objects, None, depth=True)
+            rgb_static.append(view.image)
+            depth_static.append(view.depth)
+            rgb_wrist.append(wrist.image)
+            depth_wrist.append(wrist.depth)
+        texts.append(episode.instruction)
+        tick()
+        yield schemas.taco_example(episode, np.stack(rgb_static), np.stack(rgb_wrist),
+                                   np.stack(depth_static), np.stack(depth_wrist))
+
+
+def _split(items: list, counts: dict[str, int]) -> dict[str, list]:
+    out, start = {}, 0
+    for name, count in counts.items():
+        out[name] = items[start:start + count]
+        start += count
+    return out
+
+
+def generate_world(out_dir: str, *, seed: int = 0, size: str | WorldSize = "small",
+                   progress: bool = True) -> dict:
+    """Write a complete world into `out_dir` (created; must not hold one already) and return
+    its manifest. Deterministic in (seed, size)."""
+    sizes = resolve_size(size)
+    os.makedirs(out_dir, exist_ok=True)
+    if os.path.exists(os.path.join(out_dir, MANIFEST)):
+        raise FileExistsError(f"{out_dir} already holds a synthetic world ({MANIFEST})")
+    streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)]
+    bridge_rng, fractal_rng, taco_rng, vlm_rng = streams
+    total = sizes.bridge_episodes + sizes.fractal_episodes + sizes.taco_episodes + sizes.vlm_rows
+    bar = tqdm(total=total, desc="synthetic world", unit="item", disable=not progress)
+    tick: Callable[[], None] = lambda: bar.update(1)
+    tfds.disable_progress_bar()    # our bar covers the TFDS writes
+    data_dir = os.path.join(out_dir, "tfds")
+    texts: list[str] = []
+    splits: dict[str, dict[str, int]] = {}
+
+    bridge_counts = _split_counts(sizes.bridge_episodes, "val")
+    bridge_eps = _split(_episodes(bridge_rng, sizes.bridge_episodes), bridge_counts)
+    records: dict = {}
+    bar.set_postfix_str("bridge_orig")
+    first = {"train": 0, "val": bridge_counts["train"]}
+    write_tfds("bridge_orig", DATASET_VERSIONS["bridge_orig"], schemas.bridge_features(),
+               {name: _bridge_examples(seed, eps, first[name], records, texts, tick)
+                for name, eps in bridge_eps.items()}, data_dir=data_dir)
+    splits["bridge_orig"] = bridge_counts
+
+    bar.set_postfix_str("fractal20220817_data")
+    fractal_eps = _episodes(fractal_rng, sizes.fractal_episodes)
+    write_tfds("fractal20220817_data", DATASET_VERSIONS["fractal20220817_data"],
+               schemas.fractal_features(), {"train": _fractal_examples(seed, fractal_eps, texts, tick)},
+               data_dir=data_dir)
+    splits["fractal20220817_data"] = {"train": sizes.fractal_episodes}
+
+    bar.set_postfix_str("taco_play")
+    taco_counts = _split_counts(sizes.taco_episodes, "test")
+    taco_eps = _split(_episodes(taco_rng, sizes.taco_episodes), taco_counts)
+    taco_first = {"train": 0, "test": taco_counts["train"]}
+    write_tfds("taco_play", DATASET_VERSIONS["taco_play"], schemas.taco_features(),
+               {name: _taco_examples(seed, eps, taco_first[name], texts, tick)
+                for name, eps in taco_eps.items()}, data_dir=data_dir)
+    splits["taco_play"] = taco_counts
+
+    with open(os.path.join(out_dir, "embodied_features_bridge.json"), "w") as f:
+        json.dump(records, f)
+
+    bar.set_postfix_str("vlm")
+    vlm_dir = os.path.join(out_dir, "vlm")
+    rows = vlm_rows(vlm_rng, sizes.vlm_rows,
+                    lambda index: bridge_main_camera(_camera_rng(seed, "vlm", index)),
+                    os.path.join(vlm_dir, "images"), on_row=tick)
+    with open(os.path.join(vlm_dir, "llava_synthetic.json"), "w") as f:
+        json.dump(rows, f, indent=1)
+    bar.update(sizes.vlm_rows - sum(1 for r in rows if "image" in r))
+
+    bar.set_postfix_str("tokenizer")
+    from ecot_jax.text.tokenizer import train_tiny_tokenizer  # the text layer owns tokenizers
+    train_tiny_tokenizer(_tokenizer_corpus(records, texts, row_texts(rows)),
+                         os.path.join(out_dir, "tokenizer"), vocab_size=1024)
+    bar.close()
+
+    manifest = {
+        "generator": "ecot_jax.data.synthetic", "generator_version": GENERATOR_VERSION,
+        "seed": int(seed), "size": size if isinstance(size, str) else "custom",
+        "sizes": dataclasses.asdict(sizes),
+        "datasets": {name: {"version": DATASET_VERSIONS[name],
+                            "path": f"tfds/{name}/{DATASET_VERSIONS[name]}", "splits": counts}
+                     for name, counts in splits.items()},
+        "tfds_data_dir": "tfds", "reasoning_json": "embodied_features_bridge.json",
+        "vlm_json": "vlm/llava_synthetic.json", "vlm_image_root": "vlm/images",
+        "tokenizer": "tokenizer",
+        "pixel_conventions": "gripper_position [u=column, v=row] of the 256x256 image_0; boxes "
+                             "[x0, y0, x1, y1] inclusive bounds of the visible pixels",
+    }
+    with open(os.path.join(out_dir, MANIFEST), "w") as f:
+        json.dump(manifest, f, indent=1)
+    return manifest

@@ -1,0 +1,46 @@
+"""Names, versions and sizes of a synthetic world (light: no TensorFlow import).
+
+>>> resolve_size("small", episodes=9)
+WorldSize(bridge_episodes=9, fractal_episodes=3, taco_episodes=3, vlm_rows=60)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+MANIFEST = "manifest.json"
+GENERATOR_VERSION = 2         # bump whenever the generated content changes
+EPISODES_PER_FILE = 3       # Bridge files hold several episodes: the join needs both keys
+DATASET_VERSIONS = {"bridge_orig": "1.0.0", "fractal20220817_data": "0.1.0", "taco_play": "0.1.0"}
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldSize:
+    bridge_episodes: int
+    fractal_episodes: int
+    taco_episodes: int
+    vlm_rows: int
+
+    def __post_init__(self):
+        for field in dataclasses.fields(self):
+            if getattr(self, field.name) < 1:
+                raise ValueError(f"WorldSize.{field.name} must be >= 1; got {getattr(self, field.name)}")
+
+
+SIZES = {"small": WorldSize(24, 8, 8, 60), "medium": WorldSize(240, 64, 64, 600)}
+
+
+def resolve_size(size: "str | WorldSize", episodes: int | None = None) -> WorldSize:
+    """A named size (optionally with the Bridge episode count overridden; the other two robot
+    datasets then get a third of it, at least 2) or an explicit WorldSize."""
+    if isinstance(size, WorldSize):
+        chosen = size
+    elif size in SIZES:
+        chosen = SIZES[size]
+    else:
+        raise ValueError(f"unknown synthetic world size {size!r}; choose one of {sorted(SIZES)}")
+    if episodes is not None:
+        others = max(2, episodes // 3)
+        chosen = dataclasses.replace(chosen, bridge_episodes=episodes, fractal_episodes=others,
+                                     taco_episodes=others)
+    return chosen
