@@ -1,0 +1,170 @@
+"""Our checkpoint directory -> an OpenVLA Hugging Face checkpoint directory.
+
+Owns the export: config.json (the imported file back, with the current norm stats; or one built
+from the model config), sharded safetensors + index (every tensor in its imported dtype, so
+import -> export is bit-exact), and the tokenizer files. Reads one stacked param leaf at a time,
+so a 7B export needs a few GB of RAM. Example:
+
+>>> export_hf_checkpoint("ckpt/openvla-7b", "hf/openvla-7b")
+>>> sorted(os.listdir("hf/openvla-7b"))[:3]
+['config.json', 'model-00001-of-00004.safetensors', 'model-00002-of-00004.safetensors']
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from ecot_jax.checkpoints import Checkpointer
+from ecot_jax.convert.hf_config import hf_config_from_vla, tower_prefixes, vla_config_from_hf
+from ecot_jax.convert.importer import SOURCE_FORMAT
+from ecot_jax.convert.keymap import is_unused_tower_tensor, tensor_specs, to_torch_layout
+from ecot_jax.convert.safetensors_io import write_sharded
+from ecot_jax.models.configs import VLAConfig
+
+
+def unused_tower_tensors(cfg: VLAConfig) -> dict[str, tuple[tuple[int, ...], str]]:
+    """`{key: (shape, fill)}` of the tensors OpenVLA's timm towers hold but our forward never reads
+    (fill "ones" for norm weights, else "zeros"), for exporting a model that has no extras."""
+    out: dict[str, tuple[tuple[int, ...], str]] = {}
+    for kind, prefix in tower_prefixes(cfg).items():
+        tower = getattr(cfg, kind)
+        w, m = tower.width, tower.mlp_dim
+        block = {"norm1.weight": (w,), "norm1.bias": (w,), "attn.qkv.weight": (3 * w, w), "attn.qkv.bias": (3 * w,),
+                 "attn.proj.weight": (w, w), "attn.proj.bias": (w,), "norm2.weight": (w,), "norm2.bias": (w,),
+                 "mlp.fc1.weight": (m, w), "mlp.fc1.bias": (m,), "mlp.fc2.weight": (w, m), "mlp.fc2.bias": (w,)}
+        if tower.layer_scale:
+            block.update({"ls1.scale_factor": (w,), "ls2.scale_factor": (w,)})
+        for i in range(tower.run_depth, tower.depth):
+            for name, shape in block.items():
+                out[f"{prefix}blocks.{i}.{name}"] = (shape, "ones" if name.startswith("norm") and name.endswith("weight") else "zeros")
+        out[prefix + "norm.weight"], out[prefix + "norm.bias"] = ((w,), "ones"), ((w,), "zeros")
+        if kind == "siglip":  # timm's MAP head (global_pool="map")
+            pool = {"latent": (1, 1, w), "q.weight": (w, w), "q.bias": (w,), "kv.weight": (2 * w, w), "kv.bias": (2 * w,),
+                    "proj.weight": (w, w), "proj.bias": (w,), "norm.weight": (w,), "norm.bias": (w,),
+                    "mlp.fc1.weight": (m, w), "mlp.fc1.bias": (m,), "mlp.fc2.weight": (w, m), "mlp.fc2.bias": (w,)}
+            for name, shape in pool.items():
+                out[f"{prefix}attn_pool.{name}"] = (shape, "ones" if name == "norm.weight" else "zeros")
+    return out
+
+
+def _source_config(meta: dict, cfg: VLAConfig, shapes: dict) -> dict | None:
+    """The imported config.json when it still describes this model, else None."""
+    source = meta.get("source") or {}
+    config = source.get("config_json") if source.get("format") == SOURCE_FORMAT else None
+    if config is None:
+        return None
+    try:
+        again = vla_config_from_hf(config, shapes, rms_norm_eps=cfg.llm.norm_eps)
+    except (ValueError, KeyError):
+        return None
+    same = (again.dino, again.siglip, again.llm) == (cfg.dino, cfg.siglip, cfg.llm)
+    return dict(config) if same else None
+
+
+class _LeafReader:
+    """Reads the stacked param leaves of one step one at a time (a 7B gate_proj stack is 2.9 GB in
+    bfloat16), keeping only the most recent one."""
+
+    def __init__(self, ckpt: Checkpointer, step: int, dtypes: dict[tuple[str, ...], np.dtype]):
+        self._ckpt, self._step, self._dtypes = ckpt, step, dtypes
+        self._path: tuple[str, ...] | None = None
+        self._leaf: np.ndarray | None = None
+
+    def __call__(self, path: tuple[str, ...], shape: tuple[int, ...]) -> np.ndarray:
+        if path != self._path:
+            self._leaf = None  # free the previous stack before reading the next
+            target = jax.ShapeDtypeStruct(shape, self._dtypes[path])
+            for name in reversed(path):
+                target = {name: target}
+            leaf = self._ckpt.restore_params_subset(self._step, target)
+            for name in path:
+                leaf = leaf[name]
+            self._path, self._leaf = path, np.asarray(leaf)
+        return self._leaf
+
+
+def _unused_tensors(cfg: VLAConfig, extras: dict, fill_unused: bool, dtype: np.dtype, where: Path) -> dict[str, np.ndarray]:
+    unused = {k: v for k, v in extras.items() if is_unused_tower_tensor(cfg, k)}
+    needed = unused_tower_tensors(cfg)
+    absent = sorted(set(needed) - set(unused))
+    if absent and not fill_unused:
+        raise FileNotFoundError(f"{where}: extras.npz lacks {len(absent)} tower tensors the forward never uses "
+                                f"(e.g. {absent[:3]}); pass --fill_unused to write zeros for them")
+    for key in absent:
+        shape, fill = needed[key]
+        unused[key] = (np.ones if fill == "ones" else np.zeros)(shape, dtype)
+    return unused
+
+
+def export_hf_checkpoint(checkpoint: str | os.PathLike, out_dir: str | os.PathLike, *, step: int | None = None,
+                         dtype: str | None = None, fill_unused: bool = False, max_shard_bytes: int = 5 * 2**30,
+                         show_progress: bool = True) -> Path:
+    """Writes `out_dir` in the OpenVLA Hugging Face layout from `step` (default latest) of `checkpoint`.
+
+    `dtype` (e.g. "bfloat16") overrides the stored dtypes; by default an imported checkpoint keeps
+    its source dtypes and any other is written in bfloat16 like the released checkpoints.
+    `fill_unused` writes zeros (ones for norm weights) for tower tensors the forward never uses
+    when the checkpoint has no extras (a model not imported from Hugging Face).
+    """
+    checkpoint, out_dir = Path(checkpoint), Path(out_dir)
+    if not checkpoint.is_dir():
+        raise FileNotFoundError(f"--checkpoint {checkpoint} is not a directory")
+    if out_dir.exists() and any(out_dir.iterdir()):
+        raise FileExistsError(f"--out {out_dir} is not empty; export into a new directory")
+    with Checkpointer(checkpoint) as ckpt:
+        if ckpt.latest_step() is None:
+            raise FileNotFoundError(f"{checkpoint}: no complete checkpoint step to export")
+        step = ckpt.latest_step() if step is None else step
+        meta = ckpt.read_meta(step)
+        if "model" not in meta:
+            raise KeyError(f"{checkpoint}/{step}/meta has no `model` config; it was not written by ecot_jax")
+        if not ckpt.tokenizer_dir.is_dir():
+            raise FileNotFoundError(f"{checkpoint}: no tokenizer/ directory to export (save one with Checkpointer.save_tokenizer)")
+        cfg = VLAConfig.from_dict(meta["model"])
+        specs = tensor_specs(cfg)
+        source = meta.get("source") or {}
+        main_dtype = np.dtype(dtype or source.get("dtype") or "bfloat16")
+        overrides = {} if dtype else {k: np.dtype(v) for k, v in (source.get("dtype_overrides") or {}).items()}
+        key_dtype = lambda key: overrides.get(key, main_dtype)  # noqa: E731
+        unused = _unused_tensors(cfg, ckpt.load_extras(), fill_unused, main_dtype, checkpoint)
+
+        leaf_dtypes: dict[tuple[str, ...], np.dtype] = {}
+        for key, spec in specs.items():
+            leaf_dtypes[spec.path] = np.result_type(leaf_dtypes.get(spec.path, key_dtype(key)), key_dtype(key))
+        read_leaf = _LeafReader(ckpt, step, leaf_dtypes)
+
+        def fetch(key: str) -> np.ndarray:
+            if key in unused:
+                return unused[key]
+            spec = specs[key]
+            leaf = read_leaf(spec.path, spec.param_shape)
+            value = leaf if spec.layer is None else leaf[spec.layer]
+            return to_torch_layout(value, spec.layout).astype(key_dtype(key))
+
+        # Grouped by leaf so each stack is read once; readers locate tensors by name, not position.
+        leaf_rank = {path: i for i, path in enumerate(dict.fromkeys(s.path for s in specs.values()))}
+        order = sorted(specs, key=lambda k: (leaf_rank[specs[k].path], specs[k].layer or 0)) + sorted(unused)
+        shapes = {k: (specs[k].hf_shape if k in specs else unused[k].shape) for k in order}
+        entries = [(k, shapes[k], unused[k].dtype if k in unused else key_dtype(k)) for k in order]
+
+        config = _source_config(meta, cfg, shapes)
+        if config is None:
+            config = hf_config_from_vla(cfg, norm_stats=meta.get("norm_stats"), torch_dtype=main_dtype.name)
+        config["norm_stats"] = meta.get("norm_stats")
+
+        out_dir.mkdir(parents=True, exist_ok=True)
+        total = sum(int(np.prod(shape)) * np.dtype(d).itemsize for _, shape, d in entries)
+        with tqdm(total=total, unit="B", unit_scale=True, desc="export", disable=not show_progress) as bar:
+            write_sharded(out_dir, entries, fetch, max_shard_bytes=max_shard_bytes, progress=bar.update)
+        with open(out_dir / "config.json", "w") as f:
+            json.dump(config, f, indent=2)
+        for path in sorted(ckpt.tokenizer_dir.iterdir()):
+            shutil.copy2(path, out_dir / path.name)
+    return out_dir

@@ -1,0 +1,320 @@
+"""OpenVLA Hugging Face import / export: sizes from the checkpoint itself, the param tree the model
+expects, bit-exact round trips (bfloat16 included), and errors that name the problem."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import ml_dtypes
+import numpy as np
+import pytest
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from ecot_jax.checkpoints import Checkpointer, load_checkpoint
+from ecot_jax.convert.hf_config import UnsupportedConfigError
+from ecot_jax.convert.importer import CheckpointKeyError
+from ecot_jax.convert.keymap import param_shapes, tensor_specs
+from ecot_jax.hf import export_hf_checkpoint, import_hf_checkpoint, main
+from ecot_jax.models.configs import get_model_config
+from ecot_jax.models.vla import VLA
+from hf_fixtures import (openvla_config_json, random_hf_tensors, stored_tensors, tiny_hf_vla_config,
+                         tiny_tokenizer_dir, write_hf_checkpoint)
+
+UNUSED = ("vision_backbone.featurizer.blocks.2.", "vision_backbone.featurizer.norm.",
+          "vision_backbone.fused_featurizer.blocks.2.", "vision_backbone.fused_featurizer.norm.",
+          "vision_backbone.fused_featurizer.attn_pool.")
+
+
+@pytest.fixture(scope="module")
+def hf_bf16(tmp_path_factory):
+    root = tmp_path_factory.mktemp("hf")
+    cfg = tiny_hf_vla_config()
+    tensors = random_hf_tensors(cfg, seed=1)
+    return cfg, tensors, write_hf_checkpoint(root / "hf", cfg, tensors, dtype="bfloat16", num_shards=3)
+
+
+@pytest.fixture(scope="module")
+def imported(hf_bf16, tmp_path_factory):
+    cfg, tensors, hf_dir = hf_bf16
+    out = tmp_path_factory.mktemp("ck") / "ck"
+    import_hf_checkpoint(hf_dir, out, show_progress=False)
+    return out
+
+
+def _leaf(params, path):
+    for name in path:
+        params = params[name]
+    return np.asarray(params)
+
+
+def _file_tensors(hf_dir: Path) -> dict[str, torch.Tensor]:
+    """Every tensor of a directory, read with the real safetensors library."""
+    index = json.loads((hf_dir / "model.safetensors.index.json").read_text())
+    out = {}
+    for shard in sorted(set(index["weight_map"].values())):
+        with safe_open(str(hf_dir / shard), framework="pt") as f:
+            for key in f.keys():
+                out[key] = f.get_tensor(key)
+    assert sorted(out) == sorted(index["weight_map"])
+    return out
+
+
+def _bits(t: torch.Tensor) -> bytes:
+    return t.contiguous().view(torch.uint8).numpy().tobytes()
+
+
+def test_import_infers_the_config_and_meta_without_flags(hf_bf16, imported):
+    cfg, _, hf_dir = hf_bf16
+    params, meta = load_checkpoint(imported)
+    model = meta["model"]
+    got = type(cfg).from_dict(model)
+    assert (got.dino, got.siglip, got.llm) == (cfg.dino, cfg.siglip, cfg.llm)  # GQA 4 heads / 2 kv from k_proj
+    assert (got.pad_token_id, got.base_vocab_size, got.param_dtype) == (1024, 1024, "float32")
+    assert meta["prompt_style"] == "pure" and meta["chain_layout"] == "none" and meta["step"] == 0
+    source_config = json.loads((hf_dir / "config.json").read_text())
+    assert meta["norm_stats"] == source_config["norm_stats"]
+    assert meta["source"]["config_json"] == source_config and meta["source"]["dtype"] == "bfloat16"
+    assert (imported / "tokenizer" / "tokenizer.json").read_bytes() == (hf_dir / "tokenizer.json").read_bytes()
+
+
+def test_params_match_the_models_tree_and_the_file_bit_for_bit(hf_bf16, imported):
+    cfg, tensors, _ = hf_bf16
+    params, _ = load_checkpoint(imported)
+    images, tokens = jnp.zeros((1, 224, 224, 3), jnp.uint8), jnp.ones((1, 4), jnp.int32)
+    expected = jax.eval_shape(lambda: VLA(cfg).init(jax.random.key(0), tokens, images))["params"]
+    assert jax.tree.structure(params) == jax.tree.structure(expected)
+    assert jax.tree.map(lambda x: x.shape, params) == jax.tree.map(lambda x: x.shape, expected)
+    stored = stored_tensors(tensors, "bfloat16")
+    as_f32 = lambda key: stored[key].float().numpy()  # noqa: E731
+    np.testing.assert_array_equal(_leaf(params, ("llm", "layers", "self_attn", "k_proj", "kernel"))[1],
+                                  as_f32("language_model.model.layers.1.self_attn.k_proj.weight").T)
+    np.testing.assert_array_equal(_leaf(params, ("dino", "patch_embed", "kernel")),
+                                  as_f32("vision_backbone.featurizer.patch_embed.proj.weight").transpose(2, 3, 1, 0))
+    np.testing.assert_array_equal(_leaf(params, ("dino", "blocks", "ls2", "scale"))[0],
+                                  as_f32("vision_backbone.featurizer.blocks.0.ls2.scale_factor"))
+    np.testing.assert_array_equal(_leaf(params, ("llm", "lm_head", "kernel")), as_f32("language_model.lm_head.weight").T)
+
+
+def test_unused_tensors_are_kept_as_bf16_extras(hf_bf16, imported):
+    _, tensors, _ = hf_bf16
+    extras = Checkpointer(imported).load_extras()
+    assert sorted(extras) == sorted(k for k in tensors if k.startswith(UNUSED))
+    stored = stored_tensors(tensors, "bfloat16")
+    for key, value in extras.items():
+        assert value.dtype == ml_dtypes.bfloat16 and value.tobytes() == _bits(stored[key])
+
+
+def test_import_export_import_is_bit_exact(hf_bf16, imported, tmp_path):
+    _, _, hf_dir = hf_bf16
+    exported = export_hf_checkpoint(imported, tmp_path / "hf2", max_shard_bytes=200_000, show_progress=False)
+    original, again = _file_tensors(hf_dir), _file_tensors(exported)
+    assert sorted(again) == sorted(original)
+    for key, tensor in original.items():
+        assert again[key].dtype == tensor.dtype == torch.bfloat16 and again[key].shape == tensor.shape, key
+        assert _bits(again[key]) == _bits(tensor), key
+    assert json.loads((exported / "config.json").read_text()) == json.loads((hf_dir / "config.json").read_text())
+    assert len(set(json.loads((exported / "model.safetensors.index.json").read_text())["weight_map"].values())) > 1
+    assert (exported / "tokenizer.json").read_bytes() == (hf_dir / "tokenizer.json").read_bytes()
+
+    import_hf_checkpoint(exported, tmp_path / "ck2", show_progress=False)
+    (p1, m1), (p2, m2) = load_checkpoint(imported), load_checkpoint(tmp_path / "ck2")
+    assert jax.tree.structure(p1) == jax.tree.structure(p2)
+    for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p2)):
+        assert a.dtype == b.dtype and np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    e1, e2 = Checkpointer(imported).load_extras(), Checkpointer(tmp_path / "ck2").load_extras()
+    assert all(e1[k].tobytes() == e2[k].tobytes() and e1[k].dtype == e2[k].dtype for k in e1) and e1.keys() == e2.keys()
+    m1["source"].pop("path"), m2["source"].pop("path")
+    assert m1 == m2
+
+
+def test_bfloat16_params_and_fp32_checkpoints(tmp_path):
+    cfg = tiny_hf_vla_config()
+    tensors = random_hf_tensors(cfg, seed=2)
+    hf_dir = write_hf_checkpoint(tmp_path / "hf", cfg, tensors, dtype="float32", num_shards=1)
+    import_hf_checkpoint(hf_dir, tmp_path / "bf", dtype="bfloat16", show_progress=False)
+    params, meta = load_checkpoint(tmp_path / "bf")
+    assert {x.dtype for x in jax.tree.leaves(params)} == {np.dtype(ml_dtypes.bfloat16)}
+    assert meta["model"]["param_dtype"] == "bfloat16"
+    import_hf_checkpoint(hf_dir, tmp_path / "f32", show_progress=False)
+    out = export_hf_checkpoint(tmp_path / "f32", tmp_path / "hf2", show_progress=False)
+    original, again = _file_tensors(hf_dir), _file_tensors(out)
+    assert all(again[k].dtype == torch.float32 and torch.equal(again[k], v) for k, v in original.items())
+
+
+def test_minimal_text_config_like_the_released_openvla_7b(tmp_path):
+    # openvla-7b's text_config holds only model_type / pad_token_id / torch_dtype / vocab_size.
+    cfg = tiny_hf_vla_config(llm_heads=32, llm_kv_heads=32)
+    config = openvla_config_json(cfg, minimal_text_config=True)
+    assert sorted(config["text_config"]) == ["model_type", "pad_token_id", "torch_dtype", "vocab_size"]
+    hf_dir = write_hf_checkpoint(tmp_path / "hf", cfg, random_hf_tensors(cfg), config=config, num_shards=2)
+    got = import_hf_checkpoint(hf_dir, tmp_path / "a", show_progress=False)
+    assert got.llm == cfg.llm and got.llm.norm_eps == 1e-5  # Llama-2's training eps, not LlamaConfig()'s 1e-6
+    assert import_hf_checkpoint(hf_dir, tmp_path / "b", rms_norm_eps=1e-6, show_progress=False).llm.norm_eps == 1e-6
+
+
+def test_narrow_towers_round_trip_through_vision_num_heads(tmp_path):
+    cfg = tiny_hf_vla_config(tower_heads=2, fused=False)  # one DINOv2 tower: Prismatic's 2-layer gelu-mlp
+    config = openvla_config_json(cfg)
+    assert config["vision_num_heads"] == [2] and config["vision_backbone_id"] == "dinov2-vit-l"
+    hf_dir = write_hf_checkpoint(tmp_path / "hf", cfg, random_hf_tensors(cfg), num_shards=2)
+    got = import_hf_checkpoint(hf_dir, tmp_path / "ck", show_progress=False)
+    assert got.dino == cfg.dino and got.siglip is None
+    assert "projector.fc3.weight" not in tensor_specs(got)
+
+
+def test_export_of_a_model_never_imported(tmp_path):
+    cfg = tiny_hf_vla_config()
+    rng = np.random.default_rng(0)
+    images, tokens = jnp.zeros((1, 224, 224, 3), jnp.uint8), jnp.ones((1, 4), jnp.int32)
+    abstract = jax.eval_shape(lambda: VLA(cfg).init(jax.random.key(0), tokens, images))["params"]
+    params = jax.tree.map(lambda x: rng.normal(size=x.shape).astype(np.float32), abstract)  # "trained" weights
+    with Checkpointer(tmp_path / "run") as ckpt:
+        ckpt.save(7, params, {"model": cfg.to_dict(), "norm_stats": {"d": {"action": {"q01": [0.0]}}}, "source": None})
+        with pytest.raises(FileNotFoundError, match="no tokenizer"):
+            export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", fill_unused=True, show_progress=False)
+        ckpt.save_tokenizer(tiny_tokenizer_dir(tmp_path))
+    with pytest.raises(FileNotFoundError, match="--fill_unused"):
+        export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", show_progress=False)
+    out = export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", fill_unused=True, show_progress=False)
+    config = json.loads((out / "config.json").read_text())
+    assert config["text_config"]["num_key_value_heads"] == 2 and config["torch_dtype"] == "bfloat16"
+    assert config["norm_stats"] == {"d": {"action": {"q01": [0.0]}}}
+    assert _file_tensors(out)["vision_backbone.fused_featurizer.attn_pool.kv.weight"].shape == (96, 48)
+    import_hf_checkpoint(out, tmp_path / "ck", show_progress=False)
+    again, meta = load_checkpoint(tmp_path / "ck")
+    assert type(cfg).from_dict(meta["model"]).llm == cfg.llm
+    # exported in bfloat16: the params come back rounded to bfloat16, exactly
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(a.astype(ml_dtypes.bfloat16).astype(np.float32), b)
+
+
+def test_7b_key_shapes_match_the_models_param_shapes():
+    cfg = get_model_config("7b")
+    specs = tensor_specs(cfg)
+    assert specs["projector.fc1.weight"].hf_shape == (8704, 2176)
+    assert specs["language_model.model.embed_tokens.weight"].hf_shape == (32064, 4096)
+    assert specs["vision_backbone.featurizer.reg_token"].hf_shape == (1, 4, 1024)
+    assert specs["vision_backbone.fused_featurizer.pos_embed"].hf_shape == (1, 256, 1152)
+    assert specs["vision_backbone.fused_featurizer.blocks.25.mlp.fc1.weight"].hf_shape == (4304, 1152)
+    assert "vision_backbone.fused_featurizer.blocks.26.mlp.fc1.weight" not in specs  # the unused last block
+    images, tokens = jax.ShapeDtypeStruct((1, 224, 224, 3), jnp.uint8), jax.ShapeDtypeStruct((1, 4), jnp.int32)
+    abstract = jax.eval_shape(lambda t, i: VLA(cfg).init(jax.random.key(0), t, i), tokens, images)["params"]
+    flat = {tuple(k.key for k in path): leaf.shape for path, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]}
+    assert flat == param_shapes(cfg)
+
+
+# ------------------------------------------------------------------------------ errors
+@pytest.fixture
+def hf_copy(hf_bf16, tmp_path):
+    cfg, tensors, _ = hf_bf16
+    return cfg, tensors, write_hf_checkpoint(tmp_path / "hf", cfg, tensors, num_shards=2)
+
+
+def _rewrite_shard(hf_dir: Path, edit) -> None:
+    index_path = hf_dir / "model.safetensors.index.json"
+    index = json.loads(index_path.read_text())
+    shard = hf_dir / "model-00001-of-00002.safetensors"
+    with safe_open(str(shard), framework="pt") as f:
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    edit(tensors)
+    save_file(tensors, str(shard), metadata={"format": "pt"})
+    index["weight_map"] = {k: v for k, v in index["weight_map"].items() if v != shard.name or k in tensors}
+    index["weight_map"].update({k: shard.name for k in tensors})
+    index_path.write_text(json.dumps(index))
+
+
+def test_missing_files_are_named(hf_copy, tmp_path):
+    _, _, hf_dir = hf_copy
+    with pytest.raises(FileNotFoundError, match="is not a directory"):
+        import_hf_checkpoint(tmp_path / "nothing", tmp_path / "o")
+    os.remove(hf_dir / "tokenizer.json")
+    with pytest.raises(FileNotFoundError, match="no tokenizer files"):
+        import_hf_checkpoint(hf_dir, tmp_path / "o")
+    os.remove(hf_dir / "model-00002-of-00002.safetensors")
+    with pytest.raises(FileNotFoundError, match="model-00002-of-00002.safetensors"):
+        import_hf_checkpoint(hf_dir, tmp_path / "o")
+    os.remove(hf_dir / "config.json")
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        import_hf_checkpoint(hf_dir, tmp_path / "o")
+
+
+def test_missing_and_unexpected_keys_are_listed(hf_copy, tmp_path):
+    _, _, hf_dir = hf_copy
+
+    def edit(tensors):
+        removed = [k for k in tensors if k.startswith("projector.")]
+        for key in removed:
+            del tensors[key]
+        tensors["language_model.model.layers.0.self_attn.rotary_emb.inv_freq"] = torch.zeros(4)
+        edit.removed = removed
+
+    _rewrite_shard(hf_dir, edit)
+    with pytest.raises(CheckpointKeyError) as info:
+        import_hf_checkpoint(hf_dir, tmp_path / "o")
+    message = str(info.value)
+    assert f"missing ({len(edit.removed)})" in message and all(k in message for k in edit.removed)
+    assert "unexpected (1): language_model.model.layers.0.self_attn.rotary_emb.inv_freq" in message
+    assert not (tmp_path / "o").exists()  # nothing written
+
+
+def test_shape_mismatch_names_key_expected_and_found(hf_copy, tmp_path):
+    _, _, hf_dir = hf_copy
+    key = next(k for k in json.loads((hf_dir / "model.safetensors.index.json").read_text())["weight_map"].items()
+               if k[1].startswith("model-00001") and k[0].endswith("mlp.down_proj.weight"))[0]
+
+    def edit(tensors):
+        tensors[key] = torch.zeros(64, 100, dtype=torch.bfloat16)
+
+    _rewrite_shard(hf_dir, edit)
+    with pytest.raises(ValueError, match=rf"shape mismatch for {key}: expected \[64, 160\], found \[64, 100\]"):
+        import_hf_checkpoint(hf_dir, tmp_path / "o")
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda c: c.update(timm_model_ids=["vit_large_patch14_clip_224.openai", c["timm_model_ids"][1]]),
+     "unsupported tower 'vit_large_patch14_clip_224.openai'"),
+    (lambda c: c.update(timm_override_act_layers=["quick_gelu", None]), "only the default exact GELU"),
+    (lambda c: c["text_config"].update(model_type="mistral"), "only 'llama' is supported"),
+    (lambda c: c["text_config"].update(hidden_act="gelu"), "only 'silu'"),
+    (lambda c: c.update(image_sizes=[448, 448]), "image_sizes says 448px"),
+    (lambda c: c["text_config"].update(num_key_value_heads=4), "num_key_value_heads is 4, tensor shape gives 2"),
+])
+def test_unsupported_or_inconsistent_configs(hf_copy, tmp_path, change, message):
+    _, _, hf_dir = hf_copy
+    config = json.loads((hf_dir / "config.json").read_text())
+    change(config)
+    (hf_dir / "config.json").write_text(json.dumps(config))
+    with pytest.raises((UnsupportedConfigError, ValueError), match=message):
+        import_hf_checkpoint(hf_dir, tmp_path / "o")
+
+
+def test_cli_import_and_export(hf_copy, tmp_path, capsys):
+    _, _, hf_dir = hf_copy
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent.parent)}
+    run = subprocess.run([sys.executable, "-m", "ecot_jax.hf", "import", "--hf_dir", str(hf_dir), "--out",
+                          str(tmp_path / "ck"), "--prompt_style", "vicuna", "--chain_layout", "released"],
+                         capture_output=True, text=True, env=env, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "llm 64x2" in run.stdout
+    meta = load_checkpoint(tmp_path / "ck")[1]
+    assert (meta["prompt_style"], meta["chain_layout"]) == ("vicuna", "released")
+    assert main(["export", "--checkpoint", str(tmp_path / "ck"), "--out", str(tmp_path / "hf2")]) == 0
+    assert main(["export", "--checkpoint", str(tmp_path / "ck"), "--out", str(tmp_path / "hf2")]) == 1
+    assert "is not empty" in capsys.readouterr().err
+
+
+def test_a_single_unindexed_model_safetensors_imports(hf_bf16, tmp_path):
+    cfg, tensors, _ = hf_bf16
+    hf_dir = write_hf_checkpoint(tmp_path / "hf", cfg, tensors, num_shards=1)
+    os.replace(hf_dir / "model-00001-of-00001.safetensors", hf_dir / "model.safetensors")
+    os.remove(hf_dir / "model.safetensors.index.json")
+    assert import_hf_checkpoint(hf_dir, tmp_path / "ck", show_progress=False).llm == cfg.llm
+    os.remove(hf_dir / "model.safetensors")
+    with pytest.raises(FileNotFoundError, match="no model.safetensors.index.json or model.safetensors"):
+        import_hf_checkpoint(hf_dir, tmp_path / "ck2", show_progress=False)
