@@ -1,0 +1,318 @@
+"""ECoT reasoning data: the `embodied_features_bridge.json` lookup and its join onto frames.
+
+Owns reading the released reasoning file (REFERENCE section 5), caching it in a compact form and
+answering "which reasoning belongs to this frame?".
+
+File format (one entry per Bridge episode)::
+
+    {file_path: {episode_id: {"reasoning": {"<step>": {task, plan, subtask, subtask_reason,
+                                                        move, move_reason}},
+                              "features": {"gripper_position": [[x, y], ...], "bboxes": [...], ...},
+                              "metadata": {...}}}}
+
+The real file is 1.4 GB. Python's `json.load` would need several times that in RAM, so the file is
+stream-parsed one `file_path` entry at a time and written straight into an sqlite cache of
+compressed per-episode records (reasoning + features; metadata is not needed for chains and is
+dropped). Later runs open the cache directly; it is keyed by the JSON's size, mtime and a hash of
+its first MiB, so editing the JSON rebuilds it. Peak RAM is a few MiB whatever the file size.
+
+The join key is (file_path, episode_id, RAW step index): the index of the frame in the episode as
+stored in RLDS, before any standardisation dropped frames. The reference joins after
+`bridge_orig` has dropped timestep 0, so the frame that was raw step k+1 receives the reasoning of
+raw step k; we join on the raw index carried through the pipeline (`raw_step`)::
+
+    lookup = load_reasoning("data/embodied_features_bridge.json")
+    step_reasoning, features = lookup.step(b"/path/ep.pkl", 3, raw_step=5)   # reasoning["5"]
+    lookup.step(b"/unknown", 0, raw_step=0)                                  # (None, None)
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import pathlib
+import sqlite3
+import tempfile
+import threading
+import zlib
+from typing import Any, Iterator
+
+import msgpack
+
+CACHE_FORMAT_VERSION = "1"
+_HEAD_HASH_BYTES = 1 << 20
+_READ_CHARS = 1 << 18
+_DECODED_EPISODES_KEPT = 4096
+
+log = logging.getLogger(__name__)
+
+
+class ReasoningFileError(ValueError):
+    """The reasoning JSON (or its cache) is malformed; the message names the file and offset."""
+
+
+# ------------------------------------------------------------------------------------ parsing
+def iter_top_level_items(path: str, read_chars: int = _READ_CHARS) -> Iterator[tuple[str, Any]]:
+    """Yields `(key, value)` of a JSON object file one entry at a time, never holding the file.
+
+    Example: a file `{"a": {"x": 1}, "b": []}` yields `("a", {"x": 1})` then `("b", [])`.
+    """
+    decoder = json.JSONDecoder()
+    with open(path, "r", encoding="utf-8") as f:
+        buffer, pos, eof = "", 0, False
+        consumed = 0  # characters dropped from the front of `buffer` so far
+
+        def top_up(min_free: int = 1) -> None:
+            nonlocal buffer, pos, eof, consumed
+            while not eof and len(buffer) - pos < min_free:
+                chunk = f.read(max(read_chars, min_free - (len(buffer) - pos)))
+                if not chunk:
+                    eof = True
+                consumed += pos
+                buffer = buffer[pos:] + chunk
+                pos = 0
+
+        def skip_whitespace() -> str:
+            nonlocal pos
+            while True:
+                top_up()
+                while pos < len(buffer) and buffer[pos] in " \t\r\n":
+                    pos += 1
+                if pos < len(buffer) or eof:
+                    return buffer[pos] if pos < len(buffer) else ""
+
+        def fail(what: str) -> ReasoningFileError:
+            return ReasoningFileError(
+                f"{path}: malformed reasoning JSON ({what}, near character {consumed + pos}). "
+                "Re-download embodied_features_bridge.json or fix the file."
+            )
+
+        def decode_value() -> Any:
+            nonlocal pos
+            want = read_chars
+            while True:
+                try:
+                    value, end = decoder.raw_decode(buffer, pos)
+                    # A number at the end of the buffer may continue in the next chunk.
+                    if end < len(buffer) or eof:
+                        pos = end
+                        return value
+                except json.JSONDecodeError as error:
+                    if eof:
+                        raise fail(f"bad value: {error.msg}") from None
+                top_up(len(buffer) - pos + want)  # at least `want` more characters
+                want *= 2
+
+        if skip_whitespace() != "{":
+            raise fail("the file must hold one JSON object")
+        pos += 1
+        first = True
+        while True:
+            char = skip_whitespace()
+            if char == "}":
+                return
+            if not first:
+                if char != ",":
+                    raise fail("expected ',' or '}'")
+                pos += 1
+                char = skip_whitespace()
+            if char != '"':
+                raise fail("expected a string key")
+            key = decode_value()
+            if skip_whitespace() != ":":
+                raise fail("expected ':'")
+            pos += 1
+            skip_whitespace()
+            value = decode_value()
+            yield key, value
+            first = False
+
+
+# -------------------------------------------------------------------------------------- cache
+def source_fingerprint(path: str) -> str:
+    """Size + mtime + sha256 of the first MiB: cheap, and changes whenever the file does."""
+    stat = os.stat(path)
+    with open(path, "rb") as f:
+        head = hashlib.sha256(f.read(_HEAD_HASH_BYTES)).hexdigest()[:16]
+    return f"{stat.st_size}-{stat.st_mtime_ns}-{head}"
+
+
+def _pack_episode(record: dict) -> bytes:
+    compact = {"reasoning": record.get("reasoning") or {}, "features": record.get("features")}
+    return zlib.compress(msgpack.packb(compact, use_bin_type=True), 3)
+
+
+def _unpack_episode(blob: bytes) -> dict:
+    return msgpack.unpackb(zlib.decompress(blob), raw=False, strict_map_key=False)
+
+
+def normalise_episode_id(episode_id: Any) -> str:
+    """The JSON keys episodes by strings ("0"); RLDS carries ints, numpy ints or bytes."""
+    if isinstance(episode_id, bytes):
+        episode_id = episode_id.decode("utf-8")
+    if hasattr(episode_id, "item"):
+        episode_id = episode_id.item()
+    if isinstance(episode_id, float) and episode_id.is_integer():
+        episode_id = int(episode_id)
+    return str(episode_id)
+
+
+def _as_text(file_path: Any) -> str:
+    if isinstance(file_path, bytes):
+        return file_path.decode("utf-8")
+    if hasattr(file_path, "item"):
+        return _as_text(file_path.item())
+    return str(file_path)
+
+
+def build_cache(json_path: str, cache_path: str) -> None:
+    """Streams `json_path` into an sqlite cache at `cache_path` (written atomically)."""
+    directory = os.path.dirname(os.path.abspath(cache_path))
+    os.makedirs(directory, exist_ok=True)
+    handle, tmp_path = tempfile.mkstemp(prefix=".reasoning-", suffix=".sqlite.tmp", dir=directory)
+    os.close(handle)
+    try:
+        connection = sqlite3.connect(tmp_path)
+        connection.execute("PRAGMA journal_mode=OFF")
+        connection.execute("PRAGMA synchronous=OFF")
+        connection.execute(
+            "CREATE TABLE episodes (file_path TEXT, episode_id TEXT, num_steps INTEGER,"
+            " blob BLOB, PRIMARY KEY (file_path, episode_id))"
+        )
+        connection.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT)")
+        num_episodes = num_steps = 0
+        rows, pending_bytes = [], 0
+        for file_path, episodes in iter_top_level_items(json_path):
+            if not isinstance(episodes, dict):
+                raise ReasoningFileError(
+                    f"{json_path}: entry {file_path!r} must map episode ids to records, got "
+                    f"{type(episodes).__name__}"
+                )
+            for episode_id, record in episodes.items():
+                if not isinstance(record, dict) or not isinstance(record.get("reasoning", {}), dict):
+                    raise ReasoningFileError(
+                        f"{json_path}: episode {file_path!r}/{episode_id!r} must be an object with "
+                        "a 'reasoning' object keyed by step"
+                    )
+                steps = sum(isinstance(v, dict) for v in (record.get("reasoning") or {}).values())
+                blob = _pack_episode(record)
+                rows.append((file_path, str(episode_id), steps, blob))
+                pending_bytes += len(blob)
+                num_episodes += 1
+                num_steps += steps
+            if pending_bytes >= 1 << 20:
+                connection.executemany("INSERT OR REPLACE INTO episodes VALUES (?, ?, ?, ?)", rows)
+                rows, pending_bytes = [], 0
+        connection.executemany("INSERT OR REPLACE INTO episodes VALUES (?, ?, ?, ?)", rows)
+        meta = {
+            "format_version": CACHE_FORMAT_VERSION,
+            "source": os.path.abspath(json_path),
+            "fingerprint": source_fingerprint(json_path),
+            "num_episodes": str(num_episodes),
+            "num_steps": str(num_steps),
+        }
+        connection.executemany("INSERT INTO meta VALUES (?, ?)", list(meta.items()))
+        connection.commit()
+        connection.close()
+        os.replace(tmp_path, cache_path)
+    except BaseException:
+        if os.path.exists(tmp_path):
+            os.remove(tmp_path)
+        raise
+
+
+def default_cache_dir(json_path: str) -> str:
+    return os.path.join(os.path.dirname(os.path.abspath(json_path)), ".ecot_cache")
+
+
+def cache_path_for(json_path: str, cache_dir: str | None = None) -> str:
+    name = os.path.splitext(os.path.basename(json_path))[0]
+    fingerprint = hashlib.sha256(source_fingerprint(json_path).encode()).hexdigest()[:16]
+    return os.path.join(cache_dir or default_cache_dir(json_path), f"{name}-{fingerprint}.sqlite")
+
+
+# ------------------------------------------------------------------------------------- lookup
+@dataclasses.dataclass(frozen=True)
+class Coverage:
+    num_episodes: int
+    num_steps: int
+
+    def __str__(self) -> str:
+        return f"{self.num_episodes:,} episodes, {self.num_steps:,} steps with reasoning"
+
+
+class ReasoningLookup:
+    """Read-only view of a reasoning cache; safe to share between threads.
+
+    `step(file_path, episode_id, raw_step)` returns `(step_reasoning, features)`: the step's record
+    and the episode's `features`, or `(None, None)` when the episode has no reasoning at all and
+    `(None, features)` when only that step is missing.
+    """
+
+    def __init__(self, cache_path: str, source: str = ""):
+        self.cache_path = cache_path
+        self.source = source or cache_path
+        uri = pathlib.Path(cache_path).absolute().as_uri()  # percent-escapes spaces, '?', '#'
+        self._connection = sqlite3.connect(f"{uri}?mode=ro", uri=True, check_same_thread=False)
+        self._lock = threading.Lock()
+        self._decoded: collections.OrderedDict[tuple[str, str], dict | None] = (
+            collections.OrderedDict()
+        )
+        meta = dict(self._connection.execute("SELECT key, value FROM meta").fetchall())
+        self.coverage = Coverage(int(meta["num_episodes"]), int(meta["num_steps"]))
+        self.fingerprint = meta["fingerprint"]
+
+    def episode(self, file_path: Any, episode_id: Any) -> dict | None:
+        """`{"reasoning": {"<step>": record}, "features": {...} | None}` or None."""
+        key = (_as_text(file_path), normalise_episode_id(episode_id))
+        with self._lock:
+            if key in self._decoded:
+                self._decoded.move_to_end(key)
+                return self._decoded[key]
+            row = self._connection.execute(
+                "SELECT blob FROM episodes WHERE file_path = ? AND episode_id = ?", key
+            ).fetchone()
+            record = _unpack_episode(row[0]) if row else None
+            self._decoded[key] = record
+            if len(self._decoded) > _DECODED_EPISODES_KEPT:
+                self._decoded.popitem(last=False)
+            return record
+
+    def step(self, file_path: Any, episode_id: Any, raw_step: int) -> tuple[dict | None, dict | None]:
+        record = self.episode(file_path, episode_id)
+        if record is None:
+            return None, None
+        step_record = record["reasoning"].get(str(int(raw_step)))
+        return (step_record if isinstance(step_record, dict) else None), record["features"]
+
+    def close(self) -> None:
+        self._connection.close()
+
+    def __repr__(self) -> str:
+        return f"ReasoningLookup({self.source!r}: {self.coverage})"
+
+
+def load_reasoning(json_path: str, cache_dir: str | None = None) -> ReasoningLookup:
+    """Opens the cache of `json_path`, building it first when missing or stale.
+
+    `cache_dir` defaults to `.ecot_cache/` beside the JSON (the data directory of a real run).
+    """
+    if not os.path.isfile(json_path):
+        raise FileNotFoundError(
+            f"reasoning JSON {json_path!r} not found: set config.data.reasoning_json to the ECoT "
+            "embodied_features_bridge.json (or use a mixture without reasoning)"
+        )
+    cache_path = cache_path_for(json_path, cache_dir)
+    if not os.path.exists(cache_path):
+        log.info("building reasoning cache %s from %s", cache_path, json_path)
+        build_cache(json_path, cache_path)
+    lookup = ReasoningLookup(cache_path, source=json_path)
+    if lookup.fingerprint != source_fingerprint(json_path):
+        lookup.close()
+        build_cache(json_path, cache_path)
+        lookup = ReasoningLookup(cache_path, source=json_path)
+    return lookup

@@ -1,0 +1,286 @@
+"""The loader: host batches in the section-3 layout, the raw-step reasoning join, global arrays on
+a real 8-device mesh, and the whole pipeline end to end on a generated synthetic world."""
+
+import json
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+from jax.sharding import PartitionSpec
+
+from ecot_jax.data import loader as loader_lib
+from ecot_jax.data import mixtures
+from ecot_jax.data.reasoning import load_reasoning
+from ecot_jax.data.vlm import VLMExample, VLMSource
+from ecot_jax.text.actions import ActionTokenizer
+from ecot_jax.text.batches import TokenBatcher
+from ecot_jax.text.chains import build_chain
+from ecot_jax.text.kinds import TokenKind
+from ecot_jax.text.tokenizer import load_tokenizer, train_tiny_tokenizer
+
+MAX_TOKENS = 160
+
+
+@pytest.fixture(scope="module")
+def tokenizer(tmp_path_factory):
+    texts = ["In: What action should the robot take to pick up the cup?\nOut: TASK: pick PLAN: move "
+             "VISIBLE OBJECTS: a cup [1, 2, 3, 4] SUBTASK REASONING: near SUBTASK: grasp MOVE REASONING: "
+             "because MOVE: move left GRIPPER POSITION: [10, 20] ACTION: step", "a red cup on a table"] * 20
+    return load_tokenizer(train_tiny_tokenizer(texts, tmp_path_factory.mktemp("tok"), vocab_size=1024))
+
+
+@pytest.fixture(scope="module")
+def batcher(tokenizer):
+    return TokenBatcher(tokenizer, MAX_TOKENS, "pure", ActionTokenizer.for_tokenizer(tokenizer))
+
+
+def step_record(k):
+    return {"task": f"task at {k}", "plan": "plan", "subtask": "grasp", "subtask_reason": "near",
+            "move": "move left", "move_reason": "because"}
+
+
+@pytest.fixture(scope="module")
+def lookup(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("reasoning")
+    features = {"gripper_position": [[10 + k, 20 + k] for k in range(6)],
+                "bboxes": [[[0.9, "a cup", [1, 2, 3, 4]]] for _ in range(6)]}
+    data = {"/bridge/ep.pkl": {"4": {"reasoning": {str(k): step_record(k) for k in range(6)},
+                                     "features": features, "metadata": {}}}}
+    (directory / "r.json").write_text(json.dumps(data))
+    return load_reasoning(str(directory / "r.json"), cache_dir=str(directory / "cache"))
+
+
+def data_config(**overrides):
+    config = ml_collections.ConfigDict(dict(
+        root="unused", mixture="synthetic_oxe_ecot", pinned_shares={}, reasoning_json="",
+        vlm_json="", vlm_image_root="", robot_fraction=0.75, global_batch_size=8, max_tokens=MAX_TOKENS,
+        shuffle_buffer=16, image_augmentation=False, num_threads=2, chain_layout="released",
+        reasoning_dropout=0.0, prompt_style="pure", action_window=1, future_action_horizon=0))
+    config.update(overrides)
+    return config
+
+
+def robot_batch(raw_steps, dataset_ids, file_path=b"/bridge/ep.pkl", episode_id=b"4"):
+    rows = len(raw_steps)
+    rng = np.random.default_rng(0)
+    return {
+        "image": rng.integers(0, 255, (rows, 224, 224, 3), dtype=np.uint8),
+        "language_instruction": np.array([b"pick up the cup"] * rows, object),
+        "action": rng.uniform(-1, 1, (rows, 1, 7)).astype(np.float32),
+        "raw_step": np.array(raw_steps, np.int64),
+        "timestep": np.array(raw_steps, np.int64) - 1,   # as bridge_orig: raw step 0 was dropped
+        "file_path": np.array([file_path] * rows, object),
+        "episode_id": np.array([episode_id] * rows, object),
+        "dataset_id": np.array(dataset_ids, np.int32),
+    }
+
+
+def vlm_part(rows):
+    examples = [VLMExample(str(i), None, (("human", "what is red?"), ("gpt", "a cup"))) for i in range(rows)]
+    source = VLMSource("llava.json", "", examples, {}, rows)
+    batch = {"index": np.arange(rows, dtype=np.int64), "image": np.zeros((rows, 224, 224, 3), np.uint8),
+             "has_image": np.array([i % 2 == 0 for i in range(rows)])}
+    return source, batch
+
+
+def decoded_answer(tokenizer, batch, row):
+    """The row's text after the prompt's `Out: `."""
+    text = tokenizer.decode(batch["tokens"][row][batch["token_mask"][row]])
+    return text.split("Out: ", 1)[1]
+
+
+def test_host_batch_has_the_section_3_layout(batcher, lookup):
+    source, vlm = vlm_part(2)
+    host = loader_lib.HostBatcher(data_config(), batcher, mixtures.SYNTHETIC_OXE_ECOT, lookup, source, seed=0)
+    robot = robot_batch([1, 2, 3, 0, 1, 2], [0, 0, 1, 2, 1, 0])
+    batch = host(robot, vlm)
+    expected = {"images": ((8, 224, 224, 3), np.uint8), "has_image": ((8,), np.bool_),
+                "tokens": ((8, MAX_TOKENS), np.int32), "token_mask": ((8, MAX_TOKENS), np.bool_),
+                "loss_mask": ((8, MAX_TOKENS), np.bool_), "kinds": ((8, MAX_TOKENS), np.int8),
+                "actions": ((8, 1, 7), np.float32), "is_robot": ((8,), np.bool_),
+                "dataset_id": ((8,), np.int32)}
+    assert {key: (value.shape, value.dtype) for key, value in batch.items()} == expected
+    assert batch["is_robot"].tolist() == [True] * 6 + [False] * 2
+    assert batch["dataset_id"].tolist() == [0, 0, 1, 2, 1, 0, -1, -1]
+    assert batch["has_image"].tolist() == [True] * 6 + [True, False]
+    np.testing.assert_array_equal(batch["actions"][:6], robot["action"])
+    assert not batch["actions"][6:].any()
+    np.testing.assert_array_equal(batch["images"][:6], robot["image"])
+    # Seven action tokens per robot row, the bins of its ground-truth action.
+    action_ids = batch["tokens"][0][batch["kinds"][0] == TokenKind.ACTION]
+    np.testing.assert_array_equal(action_ids, batcher.action_tokenizer.encode(robot["action"][0, 0]))
+    counters = host.counters
+    assert (counters.robot_rows, counters.vlm_rows, counters.chains_present, counters.reasoning_rows) == (6, 2, 3, 3)
+    assert counters.frames_per_dataset == {"bridge_ecot": 3, "fractal20220817_data": 2, "taco_play": 1}
+
+
+def test_reasoning_joins_on_the_raw_step_not_the_frame_position(batcher, lookup, tokenizer):
+    """bridge_orig drops raw step 0, so its first frame is raw step 1: it must get reasoning["1"]
+    (the reference gives it reasoning["0"], the step before)."""
+    host = loader_lib.HostBatcher(data_config(robot_fraction=1.0), batcher, mixtures.SYNTHETIC_OXE_ECOT,
+                                  lookup, None, seed=0)
+    batch = host(robot_batch([1, 5, 3, 2], [0, 0, 1, 0], episode_id=b"4"), None)
+    features = lookup.episode("/bridge/ep.pkl", 4)["features"]
+    for row, k in [(0, 1), (1, 5), (3, 2)]:
+        expected = build_chain(step_record(k), features, k) + " ACTION:"
+        assert decoded_answer(tokenizer, batch, row).startswith(expected), row
+    assert "task at" not in decoded_answer(tokenizer, batch, 2)        # fractal: action-only
+    kinds = batch["kinds"][2]
+    assert not ((kinds >= TokenKind.TASK) & (kinds <= TokenKind.GRIPPER_POSITION)).any()
+    unknown = host(robot_batch([1], [0], episode_id=b"99"), None)      # no reasoning for it
+    assert "task at" not in decoded_answer(tokenizer, unknown, 0)
+
+    reference = loader_lib.HostBatcher(data_config(robot_fraction=1.0, reasoning_join="reference"), batcher,
+                                       mixtures.SYNTHETIC_OXE_ECOT, lookup, None, seed=0)
+    shifted = reference(robot_batch([1, 5], [0, 0]), None)   # the reference's off-by-one, on request
+    for row, k in [(0, 0), (1, 4)]:
+        assert decoded_answer(tokenizer, shifted, row).startswith(build_chain(step_record(k), features, k))
+
+
+def test_reasoning_dropout_is_seeded_per_example(batcher, lookup, tokenizer):
+    def chains(seed):
+        host = loader_lib.HostBatcher(data_config(robot_fraction=1.0, reasoning_dropout=0.5), batcher,
+                                      mixtures.SYNTHETIC_OXE_ECOT, lookup, None, seed=seed)
+        batch = host(robot_batch([1, 1, 1, 1, 1, 1], [0] * 6), None)
+        return [decoded_answer(tokenizer, batch, row) for row in range(6)]
+
+    assert chains(0) == chains(0)
+    assert chains(0) != chains(1)
+    assert len(set(chains(0))) > 1     # the same frame, different dropout per row
+
+
+def test_global_batch_is_sharded_over_data_and_fsdp_on_8_devices(batcher, lookup):
+    assert jax.device_count() == 8
+    source, vlm = vlm_part(4)
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()).reshape(2, 4), ("data", "fsdp"))
+    host = loader_lib.HostBatcher(data_config(global_batch_size=16), batcher, mixtures.SYNTHETIC_OXE_ECOT,
+                                  lookup, source, seed=0)
+    host_batches = [host(robot_batch(list(range(12)), [0, 1, 2] * 4), vlm) for _ in range(3)]
+    loader = loader_lib.Loader(iter(host_batches), mesh, mixtures.SYNTHETIC_OXE_ECOT.names, {},
+                               host.counters, {}, (12, 4))
+    batches = list(loader)
+    assert len(batches) == 3
+    for batch, expected in zip(batches, host_batches):
+        for key, value in batch.items():
+            assert value.sharding.spec == PartitionSpec(("data", "fsdp")), key
+            assert len(value.addressable_shards) == 8
+            assert value.addressable_shards[0].data.shape[0] == 2
+            np.testing.assert_array_equal(np.asarray(value), expected[key])
+
+
+def test_prefetch_thread_reraises_pipeline_errors(batcher):
+    def broken():
+        yield {"tokens": np.zeros((8, 4), np.int32)}
+        raise RuntimeError("bad frame in file X")
+
+    mesh = loader_lib.batch_mesh()
+    loader = loader_lib.Loader(broken(), mesh, (), {}, loader_lib.LoaderCounters(), {}, (8, 0))
+    iterator = iter(loader)
+    assert next(iterator)["tokens"].shape == (8, 4)
+    with pytest.raises(RuntimeError, match="bad frame in file X"):
+        next(iterator)
+
+
+# ------------------------------------------------------------- the synthetic world, end to end
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from ecot_jax.data.synthetic import WorldSize, ensure_synthetic
+
+    root = tmp_path_factory.mktemp("world") / "synthetic"
+    return str(ensure_synthetic(root, size=WorldSize(4, 2, 2, 8), progress=False))
+
+
+def world_config(world, **overrides):
+    config = data_config(
+        root=world, pinned_shares={"bridge_ecot": 0.5}, reasoning_json=f"{world}/embodied_features_bridge.json",
+        vlm_json=f"{world}/vlm/llava_synthetic.json", vlm_image_root=f"{world}/vlm/images",
+        global_batch_size=16, max_tokens=256)
+    config.update(overrides)
+    return config
+
+
+@pytest.fixture(scope="module")
+def world_batcher(world):
+    config = ml_collections.ConfigDict({"tokenizer": f"{world}/tokenizer", "data": world_config(world)})
+    return loader_lib.batcher_from_config(config)
+
+
+def test_end_to_end_global_batches_on_an_8_device_mesh_and_deterministic(world, world_batcher):
+    """Two loaders with the same seed: one on a 2x4 mesh, one read on the host, same batches."""
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()).reshape(2, 4), ("data", "fsdp"))
+    config = world_config(world, image_augmentation=True)
+    loader = loader_lib.make_loader(config, world_batcher, mesh, seed=0)
+    assert loader.dataset_names == ("bridge_ecot", "fractal20220817_data", "taco_play")
+    assert set(loader.dataset_statistics) == {"bridge_orig", "fractal20220817_data", "taco_play"}
+    assert loader.shares["bridge_ecot"] == 0.5
+    iterator = iter(loader)
+    global_batches = [next(iterator) for _ in range(2)]
+    loader.close()
+    for batch in global_batches:
+        assert batch["images"].shape == (16, 224, 224, 3) and batch["tokens"].shape == (16, 256)
+        assert all(value.sharding.spec == PartitionSpec(("data", "fsdp")) for value in batch.values())
+        assert all(len(value.addressable_shards) == 8 for value in batch.values())
+        is_robot, dataset_id = np.asarray(batch["is_robot"]), np.asarray(batch["dataset_id"])
+        assert is_robot.sum() == 12 and not is_robot[12:].any()      # 3:1, exactly, every batch
+        assert set(dataset_id[:12]) <= {0, 1, 2} and (dataset_id[12:] == -1).all()
+        assert np.asarray(batch["images"])[:12].reshape(12, -1).std(axis=1).min() > 0   # real pixels
+    counters = loader.counters
+    assert counters.reasoning_rows > 0 and counters.chains_present == counters.reasoning_rows
+    assert counters.frames_per_dataset["bridge_ecot"] == counters.reasoning_rows
+
+    again = loader_lib.make_loader(config, world_batcher, loader_lib.batch_mesh(), seed=0).host_batches()
+    for batch in global_batches:
+        host_batch = next(again)
+        for key, value in batch.items():
+            np.testing.assert_array_equal(np.asarray(value), host_batch[key], err_msg=key)
+
+
+def test_bridge_frames_are_joined_on_their_raw_rlds_step(world):
+    """Every bridge frame's image is the raw episode's image at `raw_step` (raw step 0 is
+    dropped, so the first frame is raw step 1) and its reasoning is reasoning[str(raw_step)]."""
+    import tensorflow_datasets as tfds
+
+    from ecot_jax.data import rlds
+    from ecot_jax.data.transforms import decode_image
+
+    frames, _, _ = mixtures.make_robot_frames(
+        mixtures.SYNTHETIC_BRIDGE_ECOT, f"{world}/tfds", train=False, seed=0, shard_index=0, num_shards=1,
+        statistics_dir=f"{world}/.ecot_cache/statistics", normalization="bounds_q99", action_window=1,
+        future_action_horizon=0, pinned_shares={}, shuffle_buffer=1, num_threads=1, image_augmentation=False)
+    frames = list(frames.as_numpy_iterator())
+    builder = rlds.open_builder("bridge_orig", f"{world}/tfds")
+    raw = next(iter(tfds.as_numpy(builder.as_dataset(split=rlds.split_name(builder, train=False)))))
+    path, episode_id = raw["episode_metadata"]["file_path"], raw["episode_metadata"]["episode_id"]
+    episode = [f for f in frames if f["file_path"] == path and f["episode_id"] == str(episode_id).encode()]
+    raw_images = [step["observation"]["image_0"] for step in raw["steps"]]
+    assert [int(f["raw_step"]) for f in episode] == list(range(1, len(raw_images) - 1))  # relabelling drops the last
+    # The reference's join key, the position after the drop, is one behind the raw step.
+    assert [int(f["timestep"]) for f in episode] == list(range(0, len(raw_images) - 2))
+    with open(f"{world}/embodied_features_bridge.json") as f:
+        released = json.load(f)[path.decode()][str(episode_id)]["reasoning"]
+    lookup = load_reasoning(f"{world}/embodied_features_bridge.json", cache_dir=f"{world}/.ecot_cache")
+    for frame in episode:
+        k = int(frame["raw_step"])
+        encoded = tf_encode_png(raw_images[k])
+        np.testing.assert_array_equal(frame["image"], decode_image(encoded, 224).numpy())
+        assert lookup.step(frame["file_path"], frame["episode_id"], k)[0] == released[str(k)]
+    # The test can fail: somewhere in the episode the reasoning changes from one step to the next.
+    assert any(released[str(k)] != released[str(k - 1)] for k in range(1, len(episode)))
+
+
+def tf_encode_png(image):
+    import tensorflow as tf
+
+    return tf.io.encode_png(image)
+
+
+def test_report_prints_shares_tokens_chains_and_speed(world):
+    from ecot_jax.data import report
+
+    config = ml_collections.ConfigDict({"tokenizer": f"{world}/tokenizer", "data": world_config(world)})
+    text = report.report(config, num_batches=2, seed=0)
+    assert "2 batches x 16 rows on this host: 32 rows" in text
+    assert "stream    robot  75.00% (target 75.00%)   vision-language  25.00% (target 25.00%)" in text
+    assert "bridge_ecot" in text and "(target 50.00%)" in text
+    assert "tokens    robot: mean" in text and "chains    " in text and "samples/s" in text
