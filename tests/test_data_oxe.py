@@ -76,10 +76,46 @@ def test_conversions_match_numpy_statements():
     )
 
 
+def test_euler_at_gimbal_lock_follows_tensorflow_graphics():
+    # tensorflow_graphics `euler.from_quaternion` (used by the reference for furniture_bench and
+    # iamlab): within 1e-6 of |r20| = 1 it returns pitch = -sign(r20) pi/2, yaw = 0 and puts the
+    # whole rotation about x into roll. A plain atan2 formula returns noise for roll / yaw there.
+    half = np.sqrt(0.5)
+    cases = {
+        (0.0, half, 0.0, half): (0.0, np.pi / 2, 0.0),  # pitch +90 deg
+        (0.0, -half, 0.0, half): (0.0, -np.pi / 2, 0.0),  # pitch -90 deg
+    }
+    for roll, yaw in [(0.3, 0.0), (0.5, 0.2), (-1.0, 0.4)]:  # pitch +90: only roll - yaw is defined
+        q = Rotation.from_euler("xyz", [roll, np.pi / 2, yaw]).as_quat()
+        cases[tuple(q)] = (roll - yaw, np.pi / 2, 0.0)
+    quaternions = np.array(list(cases), np.float32)
+    got = conversions.euler_from_quaternion(tf.constant(quaternions)).numpy()
+    np.testing.assert_allclose(got, np.array(list(cases.values()), np.float32), atol=2e-6)
+    assert (got[:, 2] == 0.0).all()
+
+
 def test_bridge_gripper_binarisation_by_hand():
     # in-between values take the next decided value; a trailing undecided run keeps the raw last value
     g = tf.constant([1.0, 0.6, 0.3, 0.01, 0.4, 0.98, 0.5, 0.7])
     np.testing.assert_allclose(conversions.binarize_gripper_actions(g).numpy(), [1, 0, 0, 0, 1, 1, 0.7, 0.7])
+
+
+def test_relative_gripper_and_bridge_relabelling_by_hand():
+    # rel2abs: +1 close / -1 open, |x| <= 0.1 keeps; before the first command the gripper is in the
+    # opposite state; no command at all -> open throughout.
+    cases = [([0.0, 0.0, 1.0, 0.0, -1.0, 0.05], [1, 1, 0, 0, 1, 1]),
+             ([0.0, -1.0, 0.5, -0.05], [0, 1, 0, 0]),  # leading "keep" before an "open": closed
+             ([0.0, 0.1, -0.1], [1, 1, 1])]
+    for relative, absolute in cases:
+        got = conversions.relative_to_absolute_gripper(tf.constant(relative, tf.float32)).numpy()
+        np.testing.assert_array_equal(got, absolute)
+    # bridge relabelling: movement t = state[t+1, :6] - state[t, :6], gripper command kept, last step dropped
+    state = np.array([[0, 0, 0, 0, 0, 0, 9], [1, 2, 3, 4, 5, 6, 9], [1, 1, 1, 1, 1, 1, 9]], np.float32)
+    action = np.array([[7, 7, 7, 7, 7, 7, 1], [7, 7, 7, 7, 7, 7, 0], [7, 7, 7, 7, 7, 7, 1]], np.float32)
+    out = conversions.relabel_actions_from_states({"observation": {"state": tf.constant(state)},
+                                                   "action": tf.constant(action)})
+    np.testing.assert_array_equal(out["action"].numpy(), [[1, 2, 3, 4, 5, 6, 1], [0, -1, -2, -3, -4, -5, 0]])
+    np.testing.assert_array_equal(out["observation"]["state"].numpy(), state[:2])
 
 
 def test_registry_covers_bridge_and_the_whole_magic_soup():

@@ -154,6 +154,28 @@ def test_tf_normalisation_equals_numpy():
         )
 
 
+def test_tf_normalisation_is_bit_exact_with_the_reference_float64_statistics():
+    # The reference (`normalize_action_and_proprio`) keeps the statistics as float64 numpy arrays
+    # and mixes them into float32 tensor ops; restated literally here. Rounding q01 / q99 to
+    # float32 before `q99 - q01 + 1e-8` differs by an ulp in ~20% of these values.
+    rng = np.random.default_rng(3)
+    x = tf.constant((rng.normal(size=(500, 7)) * 0.03).astype(np.float32))
+    q01 = rng.normal(size=7) * 0.01 - 0.02
+    q99 = q01 + np.abs(rng.normal(size=7)) * 0.05
+    mean, std = rng.normal(size=7) * 0.01, np.abs(rng.normal(size=7)) * 0.02
+    low, high = q01 - 0.1, q99 + 0.1
+    low[3] = high[3] = 0.5  # an unused dim: min == max -> 0
+    mask = np.array([True] * 6 + [False])
+    stats = {"q01": q01.tolist(), "q99": q99.tolist(), "min": low.tolist(), "max": high.tolist(),
+             "mean": mean.tolist(), "std": std.tolist(), "mask": mask.tolist()}
+    reference = tf.where(mask, tf.clip_by_value(2 * (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1), x)
+    reference = tf.where(low == high, 0.0, reference).numpy()
+    np.testing.assert_array_equal(norm.normalize_tf(x, stats, "bounds_q99").numpy(), reference)
+    assert (reference[:, 3] == 0).all() and np.array_equal(reference[:, 6], x.numpy()[:, 6])
+    reference_normal = tf.where(mask, (x - mean) / (std + 1e-8), x).numpy()
+    np.testing.assert_array_equal(norm.normalize_tf(x, stats, "normal").numpy(), reference_normal)
+
+
 def test_normalisation_module_does_not_import_tensorflow():
     code = "import sys, ecot_jax.data.normalization; assert 'tensorflow' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
@@ -304,6 +326,34 @@ def test_flatten_then_decode_and_resize(root):
 def _ramp(size=64):
     x = np.tile(np.arange(size, dtype=np.float32), (size, 1))
     return np.stack([x, x.T, np.full_like(x, 128)], -1).astype(np.uint8)
+
+
+def _dlimp_augment(image, seed):
+    """dlimp `augment_image` with OpenVLA's `image_aug` kwargs, restated literally: float32 image,
+    one seed for every op, clip to [0, 1] after each, saturating cast back to uint8."""
+    x = tf.image.convert_image_dtype(image, tf.float32)
+    scale, log_ratio = (0.9, 0.9), (tf.math.log(1.0), tf.math.log(1.0))
+    h, w = tf.shape(x)[0], tf.shape(x)[1]
+    scales = tf.random.stateless_uniform((1,), seed, scale[0], scale[1])
+    ratios = tf.exp(tf.random.stateless_uniform((1,), seed, log_ratio[0], log_ratio[1]))
+    new_h = tf.clip_by_value(tf.sqrt(scales / ratios), 0, 1)
+    new_w = tf.clip_by_value(tf.sqrt(scales * ratios), 0, 1)
+    top = tf.random.stateless_uniform((1,), seed, 0, 1 - new_h)
+    left = tf.random.stateless_uniform((1,), seed, 0, 1 - new_w)
+    boxes = tf.stack([top, left, top + new_h, left + new_w], axis=1)
+    x = tf.clip_by_value(tf.image.crop_and_resize(x[None], boxes, tf.range(1), (h, w))[0], 0, 1)
+    x = tf.clip_by_value(tf.image.stateless_random_brightness(x, 0.2, seed=seed), 0, 1)
+    x = tf.clip_by_value(tf.image.stateless_random_contrast(x, 0.8, 1.2, seed=seed), 0, 1)
+    x = tf.clip_by_value(tf.image.stateless_random_saturation(x, 0.8, 1.2, seed=seed), 0, 1)
+    x = tf.clip_by_value(tf.image.stateless_random_hue(x, 0.05, seed=seed), 0, 1)
+    return tf.image.convert_image_dtype(x, tf.uint8, saturate=True)
+
+
+def test_augmentation_is_bit_exact_with_dlimp_and_the_openvla_settings():
+    image = tf.constant(np.random.default_rng(0).integers(0, 256, (40, 56, 3), dtype=np.uint8))
+    for seed in ([1, 2], [12345, 678], [2**31 - 2, 7]):
+        seed = tf.constant(seed, tf.int32)
+        np.testing.assert_array_equal(T.augment_image(image, seed).numpy(), _dlimp_augment(image, seed).numpy())
 
 
 def test_augmentation_is_seeded_and_follows_the_reference_parameters():

@@ -38,6 +38,8 @@ def test_pure_multi_turn_and_potential_prompt():
     assert b.potential_prompt("q2") == "In: q1\nOut: a1</s>In: q2\nOut:"
     assert b.prompt == "In: q1\nOut: a1</s>"
     assert PromptBuilder("vicuna").potential_prompt("hi") == f"{SYSTEM} USER: hi ASSISTANT:"
+    # the reference's get_potential_prompt does not clean the message (add_turn does)
+    assert PromptBuilder("pure").potential_prompt("<image>\n q ") == "In: <image>\n q \nOut:"
 
 
 def test_custom_system_prompt_is_stripped_and_spaced():

@@ -88,7 +88,14 @@ def unnormalize_actions(
 
 
 def normalize_tf(x, stats: dict, normalization: str):
-    """TF version of `normalize_actions` for one tensor f32[..., D] and one statistics entry."""
+    """TF version of `normalize_actions` for one tensor f32[..., D] and one statistics entry.
+
+    Bit-exact with the reference, which holds the statistics as float64 numpy arrays and mixes
+    them into float32 tensor ops: each operand is rounded to float32 where it meets the tensor,
+    but `q99 - q01 + 1e-8` (and `std + 1e-8`) and the `min == max` test are evaluated in float64
+    first. Rounding the statistics to float32 before subtracting can move the denominator by an
+    ulp and flip an action bin at a bin edge.
+    """
     import tensorflow as tf
 
     _check_normalization(normalization)
@@ -96,14 +103,18 @@ def normalize_tf(x, stats: dict, normalization: str):
         return x
     width = len(stats["mean"])
     mask = tf.constant(_mask(stats, None, width))
-    keys = ("mean", "std", "min", "max", "q01", "q99")
-    const = {k: tf.constant(np.asarray(stats[k], dtype=np.float32)) for k in keys}
+    f64 = {k: _array(stats, k) for k in ("mean", "std", "min", "max", "q01", "q99")}
+
+    def f32(value: np.ndarray):
+        return tf.constant(value.astype(np.float32))
+
     if normalization == "normal":
-        return tf.where(mask, (x - const["mean"]) / (const["std"] + EPS), x)
-    low, high = const["q01"], const["q99"]
-    scaled = tf.clip_by_value(2.0 * (x - low) / (high - low + EPS) - 1.0, -1.0, 1.0)
+        return tf.where(mask, (x - f32(f64["mean"])) / f32(f64["std"] + EPS), x)
+    denominator = f32(f64["q99"] - f64["q01"] + EPS)
+    scaled = tf.clip_by_value(2.0 * (x - f32(f64["q01"])) / denominator - 1.0, -1.0, 1.0)
     out = tf.where(mask, scaled, x)
-    return tf.where(const["min"] == const["max"], tf.zeros_like(out), out)
+    unused = tf.constant(f64["min"] == f64["max"])  # dims that never vary -> 0
+    return tf.where(unused, tf.zeros_like(out), out)
 
 
 def normalize_trajectory_tf(trajectory: dict, statistics: dict, normalization: str) -> dict:

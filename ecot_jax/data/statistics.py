@@ -5,6 +5,12 @@ Format (OpenVLA `norm_stats`, python lists / ints):
     {"action": {"mean", "std", "max", "min", "q01", "q99"}, "proprio": {...},
      "num_transitions": int, "num_trajectories": int}
 (`make_trajectory_dataset` adds `action["mask"]` from the dataset spec after loading.)
+Computed like the reference's `get_dataset_statistics`: over every standardised, un-normalised,
+un-chunked transition of split "all" (before the language filter), float32, numpy quantiles.
+The "proprio" entry is that of the reference run with `load_proprio=True` (the concatenated
+state keys); OpenVLA / ECoT train with `load_proprio=False`, where it is the summary of
+`zeros_like(action)` -- unused by the model either way. Episodes that are empty after
+standardisation are not counted in `num_trajectories` (the reference counts them).
 
     >>> key = statistics_hash(["bridge_orig", "1.0.0", "..."])
     >>> path = statistics_cache_path("/data/bridge_orig/1.0.0", key)   # .../dataset_statistics_<key>.json

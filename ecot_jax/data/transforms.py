@@ -53,6 +53,11 @@ def chunk_actions(trajectory: dict, *, window: int, future: int, absolute_mask) 
     Indices before the start repeat action 0 (as the reference); indices past the end are
     "neutral": relative dims become 0, absolute dims (e.g. the gripper) repeat the last action.
     Like the reference, neutral zeros are applied after normalisation.
+    Reference quirk not reproduced: OpenVLA / ECoT train with `goal_relabeling_strategy=
+    "uniform"`, which sets `task/timestep` to a random future frame, and `chunk_act_obs` then
+    treats actions past that random goal (not the episode end) as neutral. With the released
+    settings (window 1, future 0) both give identical actions; with future > 0 we neutralise
+    only past the episode end, which is what the chunking is meant to do.
     """
     if window < 1 or future < 0:
         raise ValueError(f"chunk_actions needs window >= 1 and future >= 0, got window={window}, future={future}")
@@ -130,15 +135,19 @@ def decode_and_resize(frame: dict, size: int = 224) -> dict:
 
 def _random_area_crop(image: tf.Tensor, seed: tf.Tensor, area: float, aspect_ratio: float) -> tf.Tensor:
     """Crop of relative area `area` and aspect `aspect_ratio` at a seeded position, resized back
-    (bilinear) to the input size. With fixed area / ratio the sampled scale is constant; the
-    offsets are drawn like dlimp's `random_resized_crop` (same seed for both axes)."""
+    (bilinear) to the input size. The same float32 ops as dlimp's `random_resized_crop` with
+    scale = [area, area], ratio = [aspect_ratio, aspect_ratio] (one seed for every draw), so
+    the crop box is bit-identical to the reference's."""
     height, width = tf.shape(image)[0], tf.shape(image)[1]
-    crop_h = min(1.0, (area / aspect_ratio) ** 0.5)
-    crop_w = min(1.0, (area * aspect_ratio) ** 0.5)
-    top = tf.random.stateless_uniform((1,), seed, 0.0, 1.0 - crop_h)
-    left = tf.random.stateless_uniform((1,), seed, 0.0, 1.0 - crop_w)
+    log_ratio = tf.math.log(aspect_ratio)
+    scale = tf.random.stateless_uniform((1,), seed, area, area)  # == float32(area); kept for bit-equality
+    ratio = tf.exp(tf.random.stateless_uniform((1,), seed, log_ratio, log_ratio))
+    crop_h = tf.clip_by_value(tf.sqrt(scale / ratio), 0, 1)
+    crop_w = tf.clip_by_value(tf.sqrt(scale * ratio), 0, 1)
+    top = tf.random.stateless_uniform((1,), seed, 0, 1 - crop_h)
+    left = tf.random.stateless_uniform((1,), seed, 0, 1 - crop_w)
     box = tf.stack([top, left, top + crop_h, left + crop_w], axis=1)
-    return tf.image.crop_and_resize(image[None], box, tf.zeros((1,), tf.int32), (height, width))[0]
+    return tf.image.crop_and_resize(image[None], box, tf.range(1), (height, width))[0]
 
 
 def augment_image(

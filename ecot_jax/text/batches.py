@@ -157,6 +157,8 @@ class TokenBatcher:
 
         A row longer than max_len loses whole tags from the end of its chain (counted in
         `num_truncated_chains`); if even the bare `ACTION:` answer is too long it is dropped.
+        On purpose unlike the reference collator, which cuts every row at `model_max_length`
+        tokens and so trains on rows whose action tokens (and EOS) were cut off.
         """
         actions_ids = np.asarray(actions_ids)
         if actions_ids.ndim != 2 or not len(instructions) == len(chains) == actions_ids.shape[0]:

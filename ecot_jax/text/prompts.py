@@ -91,7 +91,10 @@ class PromptBuilder:
         return self.prompt
 
     def potential_prompt(self, message: str) -> str:
-        """The prompt if `message` were added as the next (human) turn; the builder is unchanged."""
+        """The prompt if `message` were added as the next (human) turn; the builder is unchanged.
+
+        Like the reference's `get_potential_prompt`, `message` is used as given (no `<image>`
+        removal or strip, unlike `add_turn`)."""
         if self.num_turns % 2 != 0:
             raise ValueError("potential_prompt needs the human's turn; the last turn was human.")
-        return (self._text + self._wrap_human(clean_message(message))).removeprefix(BOS_TEXT).rstrip()
+        return (self._text + self._wrap_human(message)).removeprefix(BOS_TEXT).rstrip()

@@ -10,6 +10,7 @@ Conventions after conversion: gripper 1.0 = open, 0.0 = closed.
 
 from __future__ import annotations
 
+import numpy as np
 import tensorflow as tf
 
 OPEN_THRESHOLD = 0.95  # gripper command above this counts as "open"
@@ -85,16 +86,46 @@ def relabel_actions_from_states(trajectory: dict) -> dict:
 
 def euler_from_quaternion(quaternion: tf.Tensor) -> tf.Tensor:
     """Quaternions f32[..., 4] as (x, y, z, w) -> (roll, pitch, yaw) f32[..., 3] with
-    R = Rz(yaw) Ry(pitch) Rx(roll), the convention of tensorflow_graphics'
-    `euler.from_quaternion` (scipy: `Rotation.from_quat(q).as_euler("xyz")`).
+    R = Rz(yaw) Ry(pitch) Rx(roll) (scipy: `Rotation.from_quat(q).as_euler("xyz")`).
+
+    Follows the reference's `tensorflow_graphics` `euler.from_quaternion` step by step (that
+    package is not a dependency here): every product and matrix entry is shrunk by (1 - 2 eps),
+    r00 / r22 are pushed off zero by 2 eps, and within 1e-6 of gimbal lock (|r20| ~ 1) it
+    returns pitch = -sign(r20) pi/2, yaw = 0 and roll = atan2(-s r01, -s r02), where a plain
+    atan2 formula would return arbitrary roll / yaw.
+
+        >>> euler_from_quaternion(tf.constant([0.0, 0.7071068, 0.0, 0.7071068])).numpy()  # pitch +90 deg
+        array([0.       , 1.5707964, 0.       ], dtype=float32)
     """
-    x, y, z, w = tf.unstack(tf.cast(quaternion, tf.float32), axis=-1)
-    r00 = 1.0 - 2.0 * (y * y + z * z)
-    r10 = 2.0 * (x * y + w * z)
-    r20 = 2.0 * (x * z - w * y)
-    r21 = 2.0 * (y * z + w * x)
-    r22 = 1.0 - 2.0 * (x * x + y * y)
-    roll = tf.atan2(r21, r22)
-    pitch = -tf.asin(tf.clip_by_value(r20, -1.0, 1.0))
-    yaw = tf.atan2(r10, r00)
-    return tf.stack([roll, pitch, yaw], axis=-1)
+    quaternion = tf.cast(quaternion, tf.float32)
+    eps = 2.0 * float(np.finfo(np.float32).eps)
+
+    def shrink(value: tf.Tensor) -> tf.Tensor:
+        return value * (1.0 - eps)
+
+    def sign(value: tf.Tensor) -> tf.Tensor:  # +1 for 0, never 0
+        return tf.where(value >= 0.0, tf.ones_like(value), -tf.ones_like(value))
+
+    x, y, z, w = tf.unstack(quaternion, axis=-1)
+    tx, ty, tz = shrink(2.0 * x), shrink(2.0 * y), shrink(2.0 * z)
+    r00 = shrink(1.0 - (ty * y + tz * z))
+    r10 = shrink(ty * x + tz * w)
+    r21 = shrink(tz * y + tx * w)
+    r22 = shrink(1.0 - (tx * x + ty * y))
+    r20 = shrink(tz * x - ty * w)
+    r01 = shrink(ty * x - tz * w)
+    r02 = shrink(tz * x + ty * w)
+
+    pitch = -tf.asin(r20)
+    cos_sign = sign(tf.cos(pitch))
+    r00 = r00 + sign(r00) * eps
+    r22 = r22 + sign(r22) * eps
+    general = tf.stack(
+        [tf.atan2(r21 * cos_sign, r22 * cos_sign), pitch, tf.atan2(r10 * cos_sign, r00 * cos_sign)], axis=-1
+    )
+    r20_sign = sign(r20)
+    r02 = r02 + sign(r02) * eps
+    gimbal_roll = tf.atan2(-r20_sign * r01, -r20_sign * r02)
+    gimbal = tf.stack([gimbal_roll, -r20_sign * (np.pi / 2.0), tf.zeros_like(gimbal_roll)], axis=-1)
+    at_gimbal_lock = tf.abs(tf.abs(r20) - 1.0) < 1.0e-6
+    return tf.where(at_gimbal_lock[..., None], gimbal, general)

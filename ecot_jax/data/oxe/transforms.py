@@ -28,7 +28,7 @@ from ecot_jax.data.oxe.conversions import (
 )
 
 # Bump when any standardisation below changes meaning: it is part of the statistics cache key.
-STANDARDIZATION_CODE_VERSION = "ecot_jax-oxe-1"
+STANDARDIZATION_CODE_VERSION = "ecot_jax-oxe-2"  # 2: tensorflow_graphics-exact euler angles
 
 
 def _instruction_from_observation(trajectory: dict) -> dict:
