@@ -169,6 +169,68 @@ def test_global_batch_is_sharded_over_data_and_fsdp_on_8_devices(batcher, lookup
             np.testing.assert_array_equal(np.asarray(value), expected[key])
 
 
+TWO_HOST_WORKER = """
+import json, os
+import jax
+import numpy as np
+from jax.experimental import multihost_utils
+from ecot_jax.data import loader as loader_lib
+
+jax.distributed.initialize(os.environ["COORDINATOR"], num_processes=2, process_id=int(os.environ["PROCESS"]))
+p = jax.process_index()
+mesh = jax.sharding.Mesh(np.asarray(jax.devices()).reshape(2, 4), ("data", "fsdp"))
+# This host's 3 robot + 1 vision-language rows; the values say which host and row they are.
+host = {"tokens": (100 * p + np.arange(4 * 2, dtype=np.int32)).reshape(4, 2),
+        "is_robot": np.array([True, True, True, False])}
+loader = loader_lib.Loader(iter([host]), mesh, (), {}, loader_lib.LoaderCounters(), {}, (3, 1))
+batch = next(iter(loader))
+tokens = multihost_utils.process_allgather(batch["tokens"], tiled=True)
+is_robot = multihost_utils.process_allgather(batch["is_robot"], tiled=True)
+local_rows = sorted({s.index[0].start for s in batch["tokens"].addressable_shards})
+try:
+    loader.to_global({"tokens": np.zeros((3, 2), np.int32)})
+    error = ""
+except ValueError as e:
+    error = str(e)
+print(json.dumps({"shape": list(batch["tokens"].shape), "tokens": tokens.tolist(),
+                  "is_robot": is_robot.tolist(), "local_rows": local_rows, "error": error}))
+"""
+
+
+def test_two_hosts_each_place_their_own_rows_of_the_global_batch():
+    """Two processes x 4 CPU devices: each host's 3 + 1 rows become its slice of one 8-row
+    global batch (6 robot rows in all), and a host batch of the wrong size is a clear error."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+               COORDINATOR=f"127.0.0.1:{port}")
+    workers = [subprocess.Popen([sys.executable, "-c", TWO_HOST_WORKER], env=dict(env, PROCESS=str(i)),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    outputs = []
+    try:
+        for worker in workers:
+            out, err = worker.communicate(timeout=240)
+            assert worker.returncode == 0, err[-3000:]
+            outputs.append(json.loads(out.strip().splitlines()[-1]))
+    finally:
+        for worker in workers:
+            if worker.poll() is None:
+                worker.kill()
+    host_rows = [(100 * p + np.arange(8)).reshape(4, 2).tolist() for p in range(2)]
+    for p, output in enumerate(outputs):
+        assert output["shape"] == [8, 2]
+        assert output["tokens"] == host_rows[0] + host_rows[1]      # host p's rows are rows 4p..4p+3
+        assert output["is_robot"] == [True, True, True, False] * 2 and sum(output["is_robot"]) == 6
+        assert output["local_rows"] == [4 * p + i for i in range(4)]
+        assert "has 3 rows; this host owes 4 (3 robot + 1 vision-language) of every 8-row" in output["error"]
+
+
 def test_prefetch_thread_reraises_pipeline_errors(batcher):
     def broken():
         yield {"tokens": np.zeros((8, 4), np.int32)}
@@ -180,6 +242,32 @@ def test_prefetch_thread_reraises_pipeline_errors(batcher):
     assert next(iterator)["tokens"].shape == (8, 4)
     with pytest.raises(RuntimeError, match="bad frame in file X"):
         next(iterator)
+
+
+@pytest.mark.parametrize("overrides, error, match", [
+    (dict(vlm_json=""), ValueError, "vlm_json is empty"),
+    (dict(vlm_json="/nonexistent/llava.json"), FileNotFoundError, "/nonexistent/llava.json.*vlm_json"),
+    (dict(robot_fraction=1.0, reasoning_json="/nonexistent/r.json"), FileNotFoundError,
+     "/nonexistent/r.json.*reasoning_json"),
+    (dict(robot_fraction=1.0, reasoning_json="{lookup}", reasoning_join="position"), ValueError,
+     "reasoning_join"),
+    (dict(robot_fraction=1.0, reasoning_json="{lookup}", reasoning_dropout=1.5), ValueError,
+     r"reasoning_dropout must be in \[0, 1\]"),
+    (dict(global_batch_size=12), ValueError, "global_batch_size 12 does not divide over the 8 devices"),
+    (dict(robot_fraction=1.5), ValueError, r"robot_fraction must be in \[0, 1\]"),
+])
+def test_bad_config_fails_before_the_robot_pipeline_is_built(batcher, lookup, monkeypatch, tmp_path, overrides,
+                                                             error, match):
+    """Each of these must fail at once, not after the robot statistics (hours on a first run)."""
+    def robot_pipeline(*args, **kwargs):
+        raise AssertionError("the robot pipeline was built before the config error was raised")
+
+    monkeypatch.setattr(mixtures, "make_robot_frames", robot_pipeline)
+    if overrides.get("reasoning_json") == "{lookup}":
+        overrides["reasoning_json"] = lookup.source
+    config = data_config(mixture="oxe_magic_soup_plus_minus_ecot", root=str(tmp_path), **overrides)
+    with pytest.raises(error, match=match):
+        loader_lib.make_loader(config, batcher, loader_lib.batch_mesh(), seed=0)
 
 
 # ------------------------------------------------------------- the synthetic world, end to end
@@ -206,8 +294,12 @@ def world_batcher(world):
     return loader_lib.batcher_from_config(config)
 
 
-def test_end_to_end_global_batches_on_an_8_device_mesh_and_deterministic(world, world_batcher):
+def test_end_to_end_global_batches_on_an_8_device_mesh_and_deterministic(world, world_batcher, monkeypatch):
     """Two loaders with the same seed: one on a 2x4 mesh, one read on the host, same batches."""
+    monkeypatch.setattr(loader_lib, "_SOURCES", {})
+    parsed = []
+    real_load_llava = loader_lib.load_llava
+    monkeypatch.setattr(loader_lib, "load_llava", lambda *a: parsed.append(a) or real_load_llava(*a))
     mesh = jax.sharding.Mesh(np.asarray(jax.devices()).reshape(2, 4), ("data", "fsdp"))
     config = world_config(world, image_augmentation=True)
     loader = loader_lib.make_loader(config, world_batcher, mesh, seed=0)
@@ -234,6 +326,14 @@ def test_end_to_end_global_batches_on_an_8_device_mesh_and_deterministic(world, 
         host_batch = next(again)
         for key, value in batch.items():
             np.testing.assert_array_equal(np.asarray(value), host_batch[key], err_msg=key)
+
+    # Another seed (a restart at another step) changes both streams, not just one of them.
+    other = next(loader_lib.make_loader(config, world_batcher, loader_lib.batch_mesh(), seed=1).host_batches())
+    first = {key: np.asarray(value) for key, value in global_batches[0].items()}
+    assert not np.array_equal(other["images"][:12], first["images"][:12])     # robot frames
+    assert not np.array_equal(other["tokens"][12:], first["tokens"][12:])     # vision-language rows
+    # Three loaders (a trainer restarts one at every checkpoint), one parse of the LLaVA JSON.
+    assert len(parsed) == 1
 
 
 def test_bridge_frames_are_joined_on_their_raw_rlds_step(world):

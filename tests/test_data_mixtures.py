@@ -68,12 +68,23 @@ def test_batch_split_is_exact_per_host():
         batch_split(10, 0.75, 1)
     with pytest.raises(ValueError, match="do not divide evenly over 3 hosts"):
         batch_split(256, 0.75, 3)
+    assert batch_split(8, 0.0, 2) == (0, 4)
+    for fraction in (1.25, -0.25):   # 1.25 x 8 = 10 robot rows and -2 VLM rows, not an error before
+        with pytest.raises(ValueError, match=r"robot_fraction must be in \[0, 1\]"):
+            batch_split(8, fraction, 1)
 
 
 def test_thread_budget_is_split_by_share_with_at_least_one_each():
-    assert mixtures.allocate_threads(16, [0.13, 0.5, 0.37]) == [3, 7, 6]  # 1 each + 13 by share
-    assert sum(mixtures.allocate_threads(7, [0.01, 0.01, 0.98])) == 7
-    assert mixtures.allocate_threads(2, [0.2, 0.3, 0.5]) == [1, 1, 1]
+    # Values worked by hand from openvla's `allocate_threads` (rlds/utils/data_utils.py):
+    # 16 x [.13, .5, .37] = [2.08, 8, 5.92] -> whole parts [2, 8, 5], the spare one to 5.92.
+    assert mixtures.allocate_threads(16, [0.13, 0.5, 0.37]) == [2, 8, 6]
+    # 5 x .1 < 1: one thread each, the other 3 to the rest.
+    assert mixtures.allocate_threads(5, [0.1, 0.1, 0.8]) == [1, 1, 3]
+    # Shares need not be normalised; the two small ones are settled first, then 8 x [.25, .75].
+    assert mixtures.allocate_threads(10, [1, 1, 30, 90]) == [1, 1, 2, 6]
+    assert mixtures.allocate_threads(7, [0.01, 0.01, 0.98]) == [1, 1, 5]
+    assert mixtures.allocate_threads(2, [0.2, 0.3, 0.5]) == [1, 1, 1]   # over budget: one each
+    assert mixtures.allocate_threads(4, [0.0, 1.0]) == [1, 3]            # tf.data needs >= 1
 
 
 # ------------------------------------------------------------ the stream, on in-memory data
@@ -201,3 +212,24 @@ def test_the_shuffle_buffer_only_ever_holds_encoded_images(fake_sources):
     fake_sources()   # a source that hands over decoded pixels
     with pytest.raises(TypeError, match="encoded images"):
         robot_frames()
+
+
+def test_a_missing_build_fails_before_any_statistics_naming_dataset_and_path(tmp_path, monkeypatch):
+    """The second dataset's build is absent: the error names it, the mixture and the expected
+    path, and no statistics pass (hours on a real first run) has started."""
+    from ecot_jax.data import rlds
+
+    real_open = rlds.open_builder
+    monkeypatch.setattr(rlds, "open_builder",
+                        lambda name, data_dir: "bridge" if name == "bridge_orig" else real_open(name, data_dir))
+    computed = []
+    monkeypatch.setattr(rlds, "dataset_statistics", lambda *a, **k: computed.append(a) or {})
+    with pytest.raises(FileNotFoundError) as error:
+        mixtures.make_robot_frames(
+            mixtures.get_mixture("synthetic_oxe_ecot"), str(tmp_path), train=True, seed=0, shard_index=0,
+            num_shards=1, statistics_dir=str(tmp_path / "stats"), normalization="bounds_q99", action_window=1,
+            future_action_horizon=0, pinned_shares={}, shuffle_buffer=1, num_threads=1, image_augmentation=False)
+    message = str(error.value)
+    assert "synthetic_oxe_ecot" in message and "'fractal20220817_data'" in message
+    assert str(tmp_path / "fractal20220817_data") in message
+    assert computed == []

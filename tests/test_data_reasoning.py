@@ -83,8 +83,20 @@ def test_lookup_is_keyed_by_file_path_episode_and_raw_step(json_path, tmp_path):
 
 def test_coverage_counts_episodes_and_steps_with_reasoning(json_path, tmp_path):
     lookup = load_reasoning(json_path, cache_dir=str(tmp_path / "cache"))
-    assert (lookup.coverage.num_episodes, lookup.coverage.num_steps) == (4, 5 + 2 + 4)
-    assert str(lookup.coverage) == "4 episodes, 11 steps with reasoning"
+    # Four episode records, one of them (the unicode path) with an empty reasoning object.
+    coverage = lookup.coverage
+    assert (coverage.num_episodes, coverage.num_steps, coverage.num_records) == (3, 5 + 2 + 4, 4)
+    assert str(coverage) == "3 episodes (of 4 in the file), 11 steps with reasoning"
+
+
+def test_a_cache_of_another_format_version_is_never_opened(json_path, tmp_path, monkeypatch):
+    cache = str(tmp_path / "cache")
+    first = load_reasoning(json_path, cache_dir=cache)
+    monkeypatch.setattr(reasoning_lib, "CACHE_FORMAT_VERSION", "999")
+    newer = load_reasoning(json_path, cache_dir=cache)   # a new cache beside the old one
+    assert newer.cache_path != first.cache_path
+    with pytest.raises(ReasoningFileError, match="format '999'|expected '999'"):
+        reasoning_lib.ReasoningLookup(first.cache_path)
 
 
 def test_cache_is_reused_and_rebuilt_when_the_json_changes(json_path, tmp_path, monkeypatch):

@@ -59,7 +59,7 @@ def test_bad_rows_are_counted_skipped_and_named(tmp_path, image_root):
         good_row("two-humans", None, (("human", "Q"), ("human", "Q2"))),
         good_row("ends-human", None, (("human", "Q"), ("gpt", "A"), ("human", "Q2"))),
         good_row("empty-answer", None, (("human", "Q"), ("gpt", "  "))),
-        good_row("only-placeholder", "coco/a.jpg", (("human", "<image>"), ("gpt", "A"))),
+        good_row("image-only-prompt", "coco/a.jpg", (("human", "<image>"), ("gpt", "A"))),
         {"id": "turn-not-dict", "conversations": ["human: hi"]},
         {"id": "value-not-str", "conversations": [{"from": "human", "value": 3}, {"from": "gpt", "value": "A"}]},
         {"id": "bad-image-field", "image": 7, "conversations": [{"from": "human", "value": "Q"},
@@ -67,18 +67,20 @@ def test_bad_rows_are_counted_skipped_and_named(tmp_path, image_root):
         "not a row",
     ]
     source = load_llava(write(tmp_path, rows), str(image_root))
-    assert [example.row_id for example in source.examples] == ["ok"]
+    # An image-only question is kept (Prismatic trains on it): the human turn is just empty.
+    assert [example.row_id for example in source.examples] == ["ok", "image-only-prompt"]
+    assert source.examples[1].turns == (("human", ""), ("gpt", "A"))
     assert source.bad_rows == {
         "missing image": ["no-file"],
         "missing or empty conversations": ["no-conv", "empty-conv"],
         "wrong role order": ["gpt-first", "two-humans", "ends-human"],
-        "empty turn": ["empty-answer", "only-placeholder"],
+        "empty answer": ["empty-answer"],
         "malformed turn": ["turn-not-dict", "value-not-str"],
         "malformed image field": ["bad-image-field"],
         "malformed row": ["#12"],
     }
     summary = source.summary()
-    assert "13 rows, 1 usable, 12 skipped" in summary
+    assert "13 rows, 2 usable, 11 skipped" in summary
     assert "wrong role order: 3 (ids gpt-first, two-humans, ends-human)" in summary
 
 

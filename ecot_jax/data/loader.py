@@ -83,6 +83,8 @@ class HostBatcher:
         self.window = int(data_config.get("action_window", 1))
         self.layout = data_config.get("chain_layout", "released")
         self.dropout = float(data_config.get("reasoning_dropout", 0.0))
+        if not 0.0 <= self.dropout <= 1.0:  # else it would only fail at the first chain
+            raise ValueError(f"config.data.reasoning_dropout must be in [0, 1], got {self.dropout}")
         chains.get_layout(self.layout)  # an unknown layout fails here, before any data is read
         # "raw_step" (right) or "reference": the reference's index after dropped frames, which
         # hands bridge_orig frames the reasoning of the step before (REFERENCE 5).
@@ -189,8 +191,23 @@ class Loader:
         return self._host_batches
 
     def to_global(self, host_batch: dict[str, np.ndarray]) -> dict[str, jax.Array]:
-        return {key: jax.make_array_from_process_local_data(self.sharding, value)
-                for key, value in host_batch.items()}
+        """This host's rows -> the global batch: `process_count` slices of `rows_per_host` rows.
+
+        The global shape is stated, not inferred, so a host batch of the wrong size fails here
+        with its key instead of as a mismatched array on some other host.
+        """
+        rows = self.robot_rows_per_host + self.vlm_rows_per_host
+        global_rows = rows * jax.process_count()
+        arrays = {}
+        for key, value in host_batch.items():
+            if value.shape[0] != rows:
+                raise ValueError(
+                    f"host batch {key!r} has {value.shape[0]} rows; this host owes {rows} "
+                    f"({self.robot_rows_per_host} robot + {self.vlm_rows_per_host} vision-language) "
+                    f"of every {global_rows}-row global batch")
+            arrays[key] = jax.make_array_from_process_local_data(
+                self.sharding, value, (global_rows,) + value.shape[1:])
+        return arrays
 
     def _put(self, item) -> bool:
         """Blocks until the consumer takes room or `close()` is called (then False)."""
@@ -245,6 +262,35 @@ class Loader:
         self.close()
 
 
+# The trainer reopens the stream at every restart point (each checkpoint by default). Parsing
+# llava_v1_5_mix665k.json and checking its 665k image paths each time would cost minutes and
+# gigabytes, so the sources are kept per process, keyed by the file's identity (a changed file
+# is read again).
+_SOURCES: dict[tuple, object] = {}
+
+
+def _file_identity(path: str) -> tuple:
+    try:
+        stat = os.stat(path)
+    except OSError:
+        return (os.path.abspath(path),)  # missing: the loader below raises its clear error
+    return (os.path.abspath(path), stat.st_size, stat.st_mtime_ns)
+
+
+def _vlm_source(json_path: str, image_root: str) -> VLMSource:
+    key = ("vlm", _file_identity(json_path), os.path.abspath(image_root))
+    if key not in _SOURCES:
+        _SOURCES[key] = load_llava(json_path, image_root)
+    return _SOURCES[key]
+
+
+def _reasoning_lookup(json_path: str, directory: str) -> ReasoningLookup:
+    key = ("reasoning", _file_identity(json_path), os.path.abspath(directory))
+    if key not in _SOURCES:
+        _SOURCES[key] = load_reasoning(json_path, directory)
+    return _SOURCES[key]
+
+
 def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = True) -> Loader:
     """Builds the whole pipeline of `config.data` (docs/interfaces.md section 4)."""
     mixture = mixtures.get_mixture(data_config.mixture)
@@ -268,6 +314,26 @@ def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = Tr
     robot_options = mixtures.pipeline_options(robot_threads, int(ram_budget * robot_share))
     vlm_options = mixtures.pipeline_options(max(1, vlm_threads), int(ram_budget * (1 - robot_share)))
 
+    # The quick inputs first: a wrong path fails before the robot statistics (hours on first use).
+    vlm_source, vlm_ds = None, None
+    if vlm_rows:
+        if not data_config.get("vlm_json", ""):
+            raise ValueError(f"robot_fraction {data_config.robot_fraction} < 1 asks for vision-language "
+                             "rows but config.data.vlm_json is empty (set it, or robot_fraction=1.0)")
+        vlm_source = _vlm_source(data_config.vlm_json, data_config.get("vlm_image_root", ""))
+        print(vlm_source.summary(), flush=True)
+        vlm_ds = vlm_source.dataset(seed=seed, train=train, shard_index=jax.process_index(),
+                                    num_shards=jax.process_count(), num_parallel_calls=vlm_threads)
+        vlm_ds = vlm_ds.batch(vlm_rows, drop_remainder=True)
+
+    reasoning = None
+    if any(entry.reasoning for entry in mixture.entries) and robot_rows:
+        reasoning = _reasoning_lookup(data_config.reasoning_json, cache_dir(data_config))
+        print(f"reasoning {data_config.reasoning_json}: {reasoning.coverage}", flush=True)
+
+    # Checks chain_layout / reasoning_join now, before the robot pipeline is built.
+    host_batcher = HostBatcher(data_config, batcher, mixture, reasoning, vlm_source, seed)
+
     robot_ds, statistics, shares = None, {}, {}
     if robot_rows:
         robot_ds, statistics, shares = mixtures.make_robot_frames(
@@ -289,24 +355,6 @@ def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = Tr
         robot_ds = robot_ds.batch(robot_rows, drop_remainder=True)
         print("robot mixture " + mixture.name + ": "
               + ", ".join(f"{name} {share:.2%}" for name, share in shares.items()), flush=True)
-
-    reasoning = None
-    if any(entry.reasoning for entry in mixture.entries) and robot_rows:
-        reasoning = load_reasoning(data_config.reasoning_json, cache_dir(data_config))
-        print(f"reasoning {data_config.reasoning_json}: {reasoning.coverage}", flush=True)
-
-    vlm_source, vlm_ds = None, None
-    if vlm_rows:
-        if not data_config.get("vlm_json", ""):
-            raise ValueError(f"robot_fraction {data_config.robot_fraction} < 1 asks for vision-language "
-                             "rows but config.data.vlm_json is empty")
-        vlm_source = load_llava(data_config.vlm_json, data_config.vlm_image_root)
-        print(vlm_source.summary(), flush=True)
-        vlm_ds = vlm_source.dataset(seed=seed, train=train, shard_index=jax.process_index(),
-                                    num_shards=jax.process_count(), num_parallel_calls=vlm_threads)
-        vlm_ds = vlm_ds.batch(vlm_rows, drop_remainder=True)
-
-    host_batcher = HostBatcher(data_config, batcher, mixture, reasoning, vlm_source, seed)
 
     def numpy_batches(dataset: tf.data.Dataset | None, options) -> Iterator[dict | None]:
         if dataset is None:

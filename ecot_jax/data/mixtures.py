@@ -146,6 +146,11 @@ def sample_shares(entries: Sequence[MixtureEntry], num_transitions: Mapping[str,
 
 def batch_split(global_batch_size: int, robot_fraction: float, num_processes: int) -> tuple[int, int]:
     """(robot rows, vision-language rows) of ONE host's slice of every global batch, exact."""
+    if not 0.0 <= robot_fraction <= 1.0:
+        raise ValueError(f"robot_fraction must be in [0, 1] (0.75 = 3 robot : 1 vision-language), "
+                         f"got {robot_fraction}")
+    if global_batch_size <= 0:
+        raise ValueError(f"global_batch_size must be positive, got {global_batch_size}")
     robot_rows = global_batch_size * robot_fraction
     if not math.isclose(robot_rows, round(robot_rows), abs_tol=1e-6):
         raise ValueError(
@@ -163,17 +168,37 @@ def batch_split(global_batch_size: int, robot_fraction: float, num_processes: in
 
 
 def allocate_threads(total: int, shares: Sequence[float]) -> list[int]:
-    """Split a thread budget over datasets by share, at least one each (Octo's rule)."""
+    """Split a thread budget over datasets by share, at least one each (Octo / OpenVLA's rule).
+
+    Datasets whose share of the budget is under one thread get exactly one; the rest of the
+    budget is split over the others by share (whole parts first, then the largest remainders).
+    Example: `allocate_threads(16, [0.13, 0.5, 0.37]) == [2, 8, 6]`. A budget smaller than the
+    number of datasets (the reference asserts) gives every dataset one thread.
+    """
     if total < len(shares):
         return [1] * len(shares)
-    threads = [1] * len(shares)
-    spare = total - len(shares)
-    exact = [share * spare for share in shares]
-    for index, value in enumerate(exact):
-        threads[index] += int(value)
-    leftovers = sorted(range(len(shares)), key=lambda i: exact[i] - int(exact[i]), reverse=True)
-    for index in leftovers[: total - sum(threads)]:
-        threads[index] += 1
+    if any(share < 0 for share in shares) or not sum(shares) > 0:
+        raise ValueError(f"thread shares must be non-negative with a positive sum, got {list(shares)}")
+    weights = [share / sum(shares) for share in shares]
+    threads = [0] * len(shares)
+    remaining = total
+    while True:  # a zero share still gets its one thread (tf.data needs at least one)
+        small = [i for i, weight in enumerate(weights) if threads[i] == 0 and weight * remaining < 1]
+        if not small:
+            break
+        for i in small:
+            threads[i] += 1
+            weights[i] = 0.0
+        remaining -= len(small)
+        left = sum(weights)
+        weights = [weight / left for weight in weights] if left > 0 else weights
+    exact = [weight * remaining for weight in weights]
+    for i, value in enumerate(exact):
+        threads[i] += int(value)
+    spare = total - sum(threads)
+    by_remainder = sorted(range(len(shares)), key=lambda i: exact[i] - int(exact[i]), reverse=True)
+    for i in by_remainder[:spare]:
+        threads[i] += 1
     return threads
 
 
@@ -245,17 +270,23 @@ def make_robot_frames(mixture: Mixture, tfds_dir: str, *, train: bool, seed: int
     from ecot_jax.data import rlds, transforms
     from ecot_jax.data.oxe.specs import get_dataset_spec
 
+    # Every build is opened before any statistics are computed: a missing one fails in seconds,
+    # not after hours of statistics over the datasets before it.
+    builders = {}
+    for entry in mixture.entries:
+        if entry.rlds_name not in builders:
+            try:
+                builders[entry.rlds_name] = rlds.open_builder(entry.rlds_name, tfds_dir)
+            except FileNotFoundError as error:
+                raise FileNotFoundError(
+                    f"mixture {mixture.name!r} needs dataset {entry.rlds_name!r}: {error}") from None
     statistics, ordered = {}, {}
-    for entry in mixture.entries:  # sizes first: they set the shares, the shares set the threads
-        if entry.rlds_name not in statistics:
-            builder = rlds.open_builder(entry.rlds_name, tfds_dir)
-            # TFDS refuses parallel file reads of a build written with `disable_shuffling`.
-            ordered[entry.rlds_name] = bool(getattr(getattr(builder, "info", None),
-                                                    "disable_shuffling", False))
-            reads = 1 if ordered[entry.rlds_name] else 4
-            statistics[entry.rlds_name] = rlds.dataset_statistics(
-                builder, get_dataset_spec(entry.rlds_name), statistics_dir=statistics_dir,
-                num_parallel_reads=reads)
+    for name, builder in builders.items():  # sizes first: they set the shares, the shares the threads
+        # TFDS refuses parallel file reads of a build written with `disable_shuffling`.
+        ordered[name] = bool(getattr(getattr(builder, "info", None), "disable_shuffling", False))
+        statistics[name] = rlds.dataset_statistics(
+            builder, get_dataset_spec(name), statistics_dir=statistics_dir,
+            num_parallel_reads=1 if ordered[name] else 4)
     num_transitions = {entry.name: int(statistics[entry.rlds_name]["num_transitions"])
                        for entry in mixture.entries}
     shares = sample_shares(mixture.entries, num_transitions, pinned_shares)

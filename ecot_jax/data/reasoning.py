@@ -14,7 +14,7 @@ The real file is 1.4 GB. Python's `json.load` would need several times that in R
 stream-parsed one `file_path` entry at a time and written straight into an sqlite cache of
 compressed per-episode records (reasoning + features; metadata is not needed for chains and is
 dropped). Later runs open the cache directly; it is keyed by the JSON's size, mtime and a hash of
-its first MiB, so editing the JSON rebuilds it. Peak RAM is a few MiB whatever the file size.
+its first MiB and by the cache format version, so editing the JSON (or a new format) rebuilds it. Peak RAM is a few MiB whatever the file size.
 
 The join key is (file_path, episode_id, RAW step index): the index of the frame in the episode as
 stored in RLDS, before any standardisation dropped frames. The reference joins after
@@ -43,7 +43,7 @@ from typing import Any, Iterator
 
 import msgpack
 
-CACHE_FORMAT_VERSION = "1"
+CACHE_FORMAT_VERSION = "2"
 _HEAD_HASH_BYTES = 1 << 20
 _READ_CHARS = 1 << 18
 _DECODED_EPISODES_KEPT = 4096
@@ -184,7 +184,7 @@ def build_cache(json_path: str, cache_path: str) -> None:
             " blob BLOB, PRIMARY KEY (file_path, episode_id))"
         )
         connection.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT)")
-        num_episodes = num_steps = 0
+        num_records = num_episodes = num_steps = 0
         rows, pending_bytes = [], 0
         for file_path, episodes in iter_top_level_items(json_path):
             if not isinstance(episodes, dict):
@@ -202,7 +202,8 @@ def build_cache(json_path: str, cache_path: str) -> None:
                 blob = _pack_episode(record)
                 rows.append((file_path, str(episode_id), steps, blob))
                 pending_bytes += len(blob)
-                num_episodes += 1
+                num_records += 1
+                num_episodes += steps > 0
                 num_steps += steps
             if pending_bytes >= 1 << 20:
                 connection.executemany("INSERT OR REPLACE INTO episodes VALUES (?, ?, ?, ?)", rows)
@@ -212,6 +213,7 @@ def build_cache(json_path: str, cache_path: str) -> None:
             "format_version": CACHE_FORMAT_VERSION,
             "source": os.path.abspath(json_path),
             "fingerprint": source_fingerprint(json_path),
+            "num_records": str(num_records),
             "num_episodes": str(num_episodes),
             "num_steps": str(num_steps),
         }
@@ -231,18 +233,26 @@ def default_cache_dir(json_path: str) -> str:
 
 def cache_path_for(json_path: str, cache_dir: str | None = None) -> str:
     name = os.path.splitext(os.path.basename(json_path))[0]
-    fingerprint = hashlib.sha256(source_fingerprint(json_path).encode()).hexdigest()[:16]
+    # The format version is part of the name: a new layout never opens a stale cache.
+    key = f"{CACHE_FORMAT_VERSION}:{source_fingerprint(json_path)}"
+    fingerprint = hashlib.sha256(key.encode()).hexdigest()[:16]
     return os.path.join(cache_dir or default_cache_dir(json_path), f"{name}-{fingerprint}.sqlite")
 
 
 # ------------------------------------------------------------------------------------- lookup
 @dataclasses.dataclass(frozen=True)
 class Coverage:
+    """Episodes with at least one step of reasoning, those steps, and all episode records.
+
+    `str(Coverage(3, 11, 4))` is "3 episodes (of 4 in the file), 11 steps with reasoning".
+    """
     num_episodes: int
     num_steps: int
+    num_records: int = 0
 
     def __str__(self) -> str:
-        return f"{self.num_episodes:,} episodes, {self.num_steps:,} steps with reasoning"
+        of = f" (of {self.num_records:,} in the file)" if self.num_records != self.num_episodes else ""
+        return f"{self.num_episodes:,} episodes{of}, {self.num_steps:,} steps with reasoning"
 
 
 class ReasoningLookup:
@@ -263,7 +273,13 @@ class ReasoningLookup:
             collections.OrderedDict()
         )
         meta = dict(self._connection.execute("SELECT key, value FROM meta").fetchall())
-        self.coverage = Coverage(int(meta["num_episodes"]), int(meta["num_steps"]))
+        if meta.get("format_version") != CACHE_FORMAT_VERSION:
+            self._connection.close()
+            raise ReasoningFileError(
+                f"{cache_path}: reasoning cache format {meta.get('format_version')!r}, expected "
+                f"{CACHE_FORMAT_VERSION!r}; delete the file to rebuild it")
+        self.coverage = Coverage(int(meta["num_episodes"]), int(meta["num_steps"]),
+                                 int(meta["num_records"]))
         self.fingerprint = meta["fingerprint"]
 
     def episode(self, file_path: Any, episode_id: Any) -> dict | None:

@@ -59,7 +59,8 @@ def report(config, num_batches: int, seed: int) -> str:
     ids, robot_flags = np.concatenate(ids), np.concatenate(robot_flags)
     counters = loader.counters
     rows = len(ids)
-    lines = [f"{len(batches)} batches x {config.data.global_batch_size} rows on this host: {rows:,} rows"]
+    # On several hosts each sees its own slice of every global batch.
+    lines = [f"{len(batches)} batches x {rows // len(batches)} rows on this host: {rows:,} rows"]
     target_robot = float(config.data.robot_fraction)
     lines.append(f"stream    robot {robot_flags.mean():7.2%} (target {target_robot:.2%})   "
                  f"vision-language {1 - robot_flags.mean():7.2%} (target {1 - target_robot:.2%})")

@@ -12,9 +12,10 @@ patch slots, never where the placeholder stood::
                          #            turns=(("human", "Q"), ("gpt", "A")))
     print(source.summary())   # "665,298 rows, 665,000 usable, 298 skipped: missing image: 298 (ids ...)"
 
-Bad rows (missing image file, malformed or empty turns, roles not alternating human/gpt starting
-with human and ending with gpt) are counted, skipped and summarised with their ids; only a file
-whose rows are all bad is an error.
+Bad rows (missing image file, malformed turns, empty answers, roles not alternating human/gpt
+starting with human and ending with gpt) are counted, skipped and summarised with their ids; only
+a file whose rows are all bad is an error. A human turn that is only `<image>` is kept (an
+image-only prompt, as in Prismatic's FinetuneDataset).
 """
 
 from __future__ import annotations
@@ -111,8 +112,10 @@ def _parse_row(row, image_root: str) -> tuple[VLMExample | None, str]:
         if role != ROLES[index % 2]:
             return None, "wrong role order"
         text = turn["value"].replace("<image>", "").strip()
-        if not text:
-            return None, "empty turn"
+        # An empty question is an image-only prompt, which Prismatic trains on; an empty answer
+        # has nothing to supervise but EOS.
+        if not text and role == "gpt":
+            return None, "empty answer"
         turns.append((role, text))
     if turns[-1][0] != "gpt":
         return None, "wrong role order"
