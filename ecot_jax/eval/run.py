@@ -1,0 +1,122 @@
+"""Offline evaluation of a checkpoint on held-out episodes: metrics JSON, frame images, episode GIFs.
+
+The work behind `python eval.py --checkpoint=DIR`:
+
+>>> report = evaluate(EvalSettings(checkpoint="ckpt/run", data_root="data/synthetic", episodes=2, out="eval_out"))
+>>> report["metrics"]["action_token_accuracy"], sorted(os.listdir("eval_out"))
+(0.41, ['episode_000.gif', 'episode_000_frame_000.png', ..., 'report.json'])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ecot_jax.eval.episodes import held_out_episodes
+from ecot_jax.eval.metrics import EvalAccumulator
+from ecot_jax.eval.visualize import render_frame, save_gif
+from ecot_jax.inference.batch import BatchRunner
+from ecot_jax.inference.policy import load_generator, select_norm_stats
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalSettings:
+    checkpoint: str
+    data_root: str = "data/synthetic"
+    out: str = "eval_out"
+    dataset: str = "bridge_orig"
+    unnorm_key: str | None = None  # default: `dataset` when the checkpoint has its statistics
+    episodes: int | None = 4
+    batch_size: int = 8
+    max_new_tokens: int | None = None
+    dtype: str | None = None  # compute dtype override (e.g. float32 on CPU)
+    step: int | None = None
+    gif_episodes: int = 4  # GIFs (and frame PNGs) for the first episodes only
+    pngs_per_episode: int = 3
+    progress: bool = True
+
+
+def _resolve_data_root(data_root: str, progress: bool) -> str:
+    """A synthetic world (generated on first use) or a real TFDS directory."""
+    from ecot_jax.data.synthetic import MANIFEST, ensure_synthetic
+
+    path = Path(data_root)
+    if not path.exists() or (path / MANIFEST).is_file():
+        return str(ensure_synthetic(data_root, progress=progress))
+    return data_root
+
+
+def evaluate(settings: EvalSettings) -> dict:
+    generator, meta = load_generator(settings.checkpoint, step=settings.step, max_new_tokens=settings.max_new_tokens,
+                                     dtype=settings.dtype)
+    norm_stats = meta.get("norm_stats") or {}
+    key = settings.unnorm_key or (settings.dataset if settings.dataset in norm_stats else None)
+    unnorm_key, stats = select_norm_stats(norm_stats, key, f"checkpoint {settings.checkpoint}")
+    data_root = _resolve_data_root(settings.data_root, settings.progress)
+    out_dir = Path(settings.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    from ecot_jax.data.normalization import unnormalize_actions
+
+    layout = meta["chain_layout"]
+    episodes = list(held_out_episodes(data_root, stats, dataset=settings.dataset, num_episodes=settings.episodes,
+                                      chain_layout=layout, image_size=generator.image_size))
+    if not episodes:
+        raise ValueError(f"no held-out episodes of {settings.dataset} under {data_root}")
+    tokenizer = generator.tokenizer
+    accumulator = EvalAccumulator(layout, encode=lambda text: tokenizer.encode(text, add_special_tokens=False),
+                                  unnormalize=lambda a: unnormalize_actions(a, stats))
+    runner = BatchRunner(generator, settings.batch_size)
+    total = sum(len(e.frames) for e in episodes)
+    bar = tqdm(total=total, unit="frame", desc="eval", disable=not settings.progress, dynamic_ncols=True)
+    per_episode, images = [], []
+    started = time.perf_counter()
+    for index, episode in enumerate(episodes):
+        generations = runner.run([f.model_image for f in episode.frames], [f.instruction for f in episode.frames],
+                                 on_batch=bar.update)
+        frame_metrics = []
+        panels = []
+        for t, (frame, generation) in enumerate(zip(episode.frames, generations)):
+            true_ids = generator.action_tokenizer.encode(frame.normalized_action)
+            numbers = accumulator.add(frame, generation, true_ids)
+            frame_metrics.append(numbers)
+            if index < settings.gif_episodes:
+                footer = (f"action acc {numbers['action_token_accuracy']:.2f}  tokens {generation.num_tokens}  "
+                          f"true move: {_true_move(frame.chain)}")
+                panels.append(render_frame(frame.image, generation.parsed, frame.objects, frame.gripper,
+                                           generation.chain_text, true_chain=frame.chain, title=f"{frame.instruction}  (step {frame.raw_step})",
+                                           footer=footer))
+        if panels:
+            gif = save_gif(panels, out_dir / f"episode_{index:03d}.gif")
+            images.append(gif.name)
+            for t in np.linspace(0, len(panels) - 1, min(settings.pngs_per_episode, len(panels))).astype(int):
+                name = f"episode_{index:03d}_frame_{t:03d}.png"
+                panels[t].save(out_dir / name)
+                images.append(name)
+        per_episode.append({"file_path": episode.file_path, "episode_id": episode.episode_id,
+                            "frames": len(episode.frames),
+                            "action_token_accuracy": float(np.mean([m["action_token_accuracy"] for m in frame_metrics]))})
+        bar.set_postfix(episodes=index + 1, frames_per_s=f"{bar.n / max(time.perf_counter() - started, 1e-9):.2f}")
+    bar.close()
+    accumulator.generation_s = runner.generation_s
+    report = {
+        "checkpoint": str(settings.checkpoint), "source": meta.get("source"), "step": meta.get("step"),
+        "data_root": str(data_root), "dataset": settings.dataset, "unnorm_key": unnorm_key, "chain_layout": layout,
+        "settings": dataclasses.asdict(settings), "metrics": accumulator.summary(), "per_episode": per_episode,
+        "images": images, "wall_s": time.perf_counter() - started,
+    }
+    with open(out_dir / "report.json", "w") as f:
+        json.dump(report, f, indent=1)
+    return report
+
+
+def _true_move(chain: str) -> str:
+    from ecot_jax.text.chains import parse_chain
+
+    return parse_chain(chain).move or "-" if chain else "-"

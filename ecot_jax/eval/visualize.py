@@ -1,0 +1,113 @@
+"""Pictures of evaluated frames: boxes, predicted vs true gripper points, chain text beside the frame.
+
+Ground truth is green, predictions are red. Coordinates are pixels of the stored image (256x256
+`image_0` for Bridge), drawn on it scaled up by `scale`.
+
+>>> panel = render_frame(frame.image, parsed, frame.objects, frame.gripper, chain_text, title="step 3")
+>>> panel.save("frame.png"); save_gif([panel, ...], "episode.gif")
+"""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from PIL import Image, ImageDraw, ImageFont
+
+from ecot_jax.text.chains import ParsedChain
+
+TRUE_COLOR = (40, 200, 60)
+PRED_COLOR = (230, 40, 40)
+TEXT_COLOR = (20, 20, 20)
+PANEL_WIDTH = 560
+
+
+def _font(size: int) -> ImageFont.ImageFont:
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1 has only the fixed bitmap font
+        return ImageFont.load_default()
+
+
+def _boxes(draw: ImageDraw.ImageDraw, objects, color, scale: float, font, label_below: bool) -> None:
+    for name, box in objects or []:
+        if len(box) != 4:
+            continue
+        x0, y0, x1, y1 = (float(v) * scale for v in box)
+        draw.rectangle([x0, y0, x1, y1], outline=color, width=2)
+        position = (x0 + 2, y1 + 1 if label_below else y0 - 14)
+        label = str(name)[:24]
+        draw.rectangle(draw.textbbox(position, label, font=font), fill=(255, 255, 255))
+        draw.text(position, label, fill=color, font=font)
+
+
+def _points(draw: ImageDraw.ImageDraw, points, color, scale: float, cross: bool) -> None:
+    points = [(float(p[0]) * scale, float(p[1]) * scale) for p in points or [] if len(p) >= 2]
+    if len(points) > 1:
+        draw.line(points, fill=color, width=1)
+    for i, (x, y) in enumerate(points):
+        r = 5 if i == 0 else 3
+        if cross:
+            draw.line([x - r, y - r, x + r, y + r], fill=color, width=2)
+            draw.line([x - r, y + r, x + r, y - r], fill=color, width=2)
+        else:
+            draw.ellipse([x - r, y - r, x + r, y + r], outline=color, width=2)
+
+
+def render_frame(image: np.ndarray, parsed: ParsedChain | None, true_objects: Sequence, true_gripper: Sequence,
+                 chain_text: str, *, true_chain: str = "", title: str = "", footer: str = "",
+                 scale: float = 2.0) -> Image.Image:
+    """`image: uint8[H, W, 3]` with annotations, and a text panel with the predicted `chain_text`
+    (and, below it in green, the `true_chain`) on the right."""
+    base = Image.fromarray(np.asarray(image, np.uint8)).convert("RGB")
+    base = base.resize((int(base.width * scale), int(base.height * scale)), Image.NEAREST)
+    draw = ImageDraw.Draw(base)
+    small = _font(12)
+    _boxes(draw, true_objects, TRUE_COLOR, scale, small, label_below=True)
+    _boxes(draw, parsed.objects if parsed else None, PRED_COLOR, scale, small, label_below=False)
+    _points(draw, true_gripper, TRUE_COLOR, scale, cross=False)
+    _points(draw, parsed.gripper if parsed else None, PRED_COLOR, scale, cross=True)
+
+    panel = Image.new("RGB", (base.width + PANEL_WIDTH, max(base.height, 200)), (250, 250, 250))
+    panel.paste(base, (0, 0))
+    text = ImageDraw.Draw(panel)
+    font = _font(14)
+    x, y = base.width + 10, 8
+    if title:
+        text.text((x, y), title, fill=TEXT_COLOR, font=_font(16))
+        y += 22
+    text.text((x, y), "green: ground truth   red: prediction", fill=(90, 90, 90), font=small)
+    y += 18
+    sections = [("prediction", chain_text or "(no chain)", PRED_COLOR)]
+    if true_chain:
+        sections.append(("ground truth", true_chain, TRUE_COLOR))
+    bottom = panel.height - 36
+    for number, (heading, body, color) in enumerate(sections):
+        # Each section gets its share of the panel so the ground truth is never pushed off.
+        limit = y + (bottom - y) // (len(sections) - number)
+        text.text((x, y), heading, fill=color, font=small)
+        y += 15
+        for line in textwrap.wrap(body, width=68):
+            if y > limit - 17:
+                text.text((x, y), "...", fill=TEXT_COLOR, font=font)
+                y += 17
+                break
+            text.text((x, y), line, fill=TEXT_COLOR, font=font)
+            y += 17
+        y += 6
+    if footer:
+        for i, line in enumerate(textwrap.wrap(footer, width=72)[:2]):
+            text.text((x, panel.height - 34 + 15 * i), line, fill=(60, 60, 160), font=small)
+    return panel
+
+
+def save_gif(frames: Sequence[Image.Image], path: str | Path, *, frame_ms: int = 400) -> Path:
+    """An animated GIF of `frames` (looping)."""
+    if not frames:
+        raise ValueError(f"save_gif: no frames for {path}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames[0].save(path, save_all=True, append_images=list(frames[1:]), duration=frame_ms, loop=0)
+    return path

@@ -1,0 +1,210 @@
+"""The KV-cache sampler: one jitted prefill, then a jitted `lax.while_loop` decode.
+
+Owns prompt padding and bucketing, the immutable sampling state, per-row EOS handling and the
+token budget. Forced prefixes (`TASK:`, or a frozen high-level chain) are simply the end of the
+prompt: the caller tokenizes `prompt + prefix` and the loop continues from there.
+
+>>> sampler = Sampler(VLA(config), params, max_new_tokens=64)
+>>> out = sampler([prompt_ids_a, prompt_ids_b], images)      # ragged prompts, uint8[2, 224, 224, 3]
+>>> out.row(0)        # generated ids of row 0, up to and including EOS
+[312, 77, ..., 2]
+>>> out.lengths, out.finished
+(array([40, 64]), array([ True, False]))      # row 1 ran out of budget
+
+Prompt lengths are padded up to a bucket (`bucket_length`), so all prompts of lengths 17..32 share
+one compiled program; `Sampler.num_compiles` counts the traces.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Sequence
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ecot_jax.inference.samplers import Greedy, SamplingRule
+
+
+def bucket_length(length: int, minimum: int = 16, step: int = 64) -> int:
+    """Padded prompt length: powers of two from `minimum` up to `step`, then multiples of `step`.
+
+    >>> [bucket_length(n) for n in (3, 16, 17, 40, 64, 65, 130)]
+    [16, 16, 32, 64, 64, 128, 192]
+    """
+    if length < 1:
+        raise ValueError(f"bucket_length: a prompt needs at least one token (BOS), got length {length}")
+    if length > step:
+        return -(-length // step) * step
+    bucket = minimum
+    while bucket < length:
+        bucket *= 2
+    return min(bucket, step)
+
+
+def pad_prompts(prompts: Sequence[Sequence[int]], length: int, pad_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """Left-pad ragged prompts to `length`, so every row's last prompt token sits at `length - 1`.
+
+    The model splices the patches in after each row's first real token (its BOS) and numbers
+    positions `cumsum(valid) - 1`, so the pads shift neither positions nor attention.
+
+    >>> pad_prompts([[1, 5, 6], [1, 7]], 4, pad_id=0)
+    (array([[0, 1, 5, 6],
+           [0, 0, 1, 7]], dtype=int32), array([[False,  True,  True,  True],
+           [False, False,  True,  True]]))
+    """
+    tokens = np.full((len(prompts), length), pad_id, dtype=np.int32)
+    mask = np.zeros((len(prompts), length), dtype=bool)
+    for row, prompt in enumerate(prompts):
+        prompt = list(prompt)
+        if not prompt:
+            raise ValueError(f"pad_prompts: prompt {row} is empty; it needs at least the BOS token")
+        if len(prompt) > length:
+            raise ValueError(f"pad_prompts: prompt {row} has {len(prompt)} tokens, more than the padded length {length}")
+        tokens[row, length - len(prompt):] = prompt
+        mask[row, length - len(prompt):] = True
+    return tokens, mask
+
+
+@flax.struct.dataclass
+class SamplingState:
+    """Everything the decode loop carries; each step returns a new one (nothing is mutated)."""
+
+    step: jax.Array  # int32[]: tokens generated so far (all rows)
+    tokens: jax.Array  # int32[B, N]: generated ids, pad after a row's EOS
+    logprobs: jax.Array  # f32[B, N]: log p(token) under the model's (untempered) distribution
+    lengths: jax.Array  # int32[B]: generated tokens per row, EOS included
+    done: jax.Array  # bool[B]: row emitted EOS
+    logits: jax.Array  # f32[B, V]: the model's logits for the next token
+    cache: Any  # KVCache
+    rng: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleOutput:
+    """Host-side result of one `Sampler` call."""
+
+    tokens: np.ndarray  # int32[B, N]
+    logprobs: np.ndarray  # f32[B, N]
+    lengths: np.ndarray  # int32[B]: generated tokens incl. EOS
+    finished: np.ndarray  # bool[B]: True where the row ended with EOS, False where the budget ran out
+    prompt_length: int  # padded (bucketed) prompt length used
+    prefill_s: float
+    decode_s: float
+
+    def row(self, index: int) -> list[int]:
+        return self.tokens[index, : self.lengths[index]].tolist()
+
+
+class Sampler:
+    """Generates continuations of ragged prompts from a `VLA` with a fixed-size KV cache.
+
+    `model` is a `ecot_jax.models.vla.VLA` (anything with its `prefill`/`decode_step` methods and a
+    `config` with `eos_token_id`, `pad_token_id`, `num_patches`).
+    """
+
+    def __init__(self, model, params, *, max_new_tokens: int = 1024, rule: SamplingRule = Greedy(),
+                 min_bucket: int = 16, bucket_step: int = 64):
+        if max_new_tokens < 1:
+            raise ValueError(f"Sampler: max_new_tokens must be >= 1, got {max_new_tokens}")
+        self.model = model
+        self.params = params
+        self.max_new_tokens = max_new_tokens
+        self.rule = rule
+        self.min_bucket, self.bucket_step = min_bucket, bucket_step
+        self.eos_id = int(model.config.eos_token_id)
+        self.pad_id = int(model.config.pad_token_id)
+        self.num_patches = int(model.config.num_patches)
+        self.num_compiles = 0  # traces of the prefill (one per bucket, batch size and budget)
+        self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_size",))
+        self._decode = jax.jit(self._decode_impl, static_argnames=("rule", "max_new_tokens"))
+
+    # -- traced programs ------------------------------------------------------------------------
+    def _prefill_impl(self, params, tokens, token_mask, images, has_image, *, cache_size):
+        self.num_compiles += 1  # runs only while tracing
+        return self.model.apply({"params": params}, tokens, images, has_image, token_mask,
+                                cache_size=cache_size, method=type(self.model).prefill)
+
+    def _decode_impl(self, params, logits, cache, rng, *, rule, max_new_tokens):
+        batch = logits.shape[0]
+        state = SamplingState(
+            step=jnp.zeros((), jnp.int32),
+            tokens=jnp.full((batch, max_new_tokens), self.pad_id, jnp.int32),
+            logprobs=jnp.zeros((batch, max_new_tokens), jnp.float32),
+            lengths=jnp.zeros((batch,), jnp.int32),
+            done=jnp.zeros((batch,), bool),
+            logits=logits.astype(jnp.float32),
+            cache=cache,
+            rng=rng,
+        )
+
+        def decode(token, cache):
+            new_logits, new_cache = self.model.apply({"params": params}, token, cache,
+                                                     method=type(self.model).decode_step)
+            return new_logits.astype(jnp.float32), new_cache
+
+        def body(s: SamplingState) -> SamplingState:
+            def keep(token, cache):
+                return s.logits, cache
+
+            chosen = rule(s.logits, jax.random.fold_in(s.rng, s.step))
+            token = jnp.where(s.done, self.pad_id, chosen)
+            logprob = jnp.take_along_axis(jax.nn.log_softmax(s.logits, axis=-1), token[:, None], axis=-1)[:, 0]
+            logprob = jnp.where(s.done, 0.0, logprob)
+            done = s.done | (token == self.eos_id)
+            step = s.step + 1
+            # Skip the model call after the last token: its logits would never be used.
+            more = (step < max_new_tokens) & ~jnp.all(done)
+            new_logits, cache = jax.lax.cond(more, decode, keep, token, s.cache)
+            return s.replace(
+                step=step,
+                tokens=s.tokens.at[:, s.step].set(token),
+                logprobs=s.logprobs.at[:, s.step].set(logprob),
+                lengths=s.lengths + (~s.done).astype(jnp.int32),
+                done=done,
+                logits=new_logits,
+                cache=cache,
+            )
+
+        def cond(s: SamplingState) -> jax.Array:
+            return (s.step < max_new_tokens) & ~jnp.all(s.done)
+
+        final = jax.lax.while_loop(cond, body, state)
+        return final.tokens, final.logprobs, final.lengths, final.done
+
+    # -- host API -------------------------------------------------------------------------------
+    def prompt_bucket(self, longest_prompt: int) -> int:
+        return bucket_length(longest_prompt, self.min_bucket, self.bucket_step)
+
+    def __call__(self, prompts: Sequence[Sequence[int]], images: np.ndarray, has_image: np.ndarray | None = None,
+                 *, rng: jax.Array | None = None, max_new_tokens: int | None = None,
+                 rule: SamplingRule | None = None) -> SampleOutput:
+        """Continue each prompt (a list of ids starting with BOS) until EOS or the token budget.
+
+        `images: uint8[B, 224, 224, 3]`; `has_image: bool[B]` (default all True).
+        """
+        budget = self.max_new_tokens if max_new_tokens is None else int(max_new_tokens)
+        rule = self.rule if rule is None else rule
+        images = np.asarray(images)
+        if images.ndim != 4 or images.shape[0] != len(prompts):
+            raise ValueError(f"Sampler: images must be uint8[B, H, W, 3] with B = {len(prompts)} prompts, "
+                             f"got shape {images.shape}")
+        has_image = np.ones(len(prompts), bool) if has_image is None else np.asarray(has_image, bool)
+        length = self.prompt_bucket(max(len(p) for p in prompts))
+        tokens, mask = pad_prompts(prompts, length, self.pad_id)
+        cache_size = length + self.num_patches + budget
+        rng = jax.random.key(0) if rng is None else rng
+
+        start = time.perf_counter()
+        logits, cache = self._prefill(self.params, tokens, mask, images, has_image, cache_size=cache_size)
+        jax.block_until_ready(logits)
+        prefilled = time.perf_counter()
+        out = self._decode(self.params, logits, cache, rng, rule=rule, max_new_tokens=budget)
+        out_tokens, logprobs, lengths, done = jax.device_get(out)
+        finished = time.perf_counter()
+        return SampleOutput(tokens=np.asarray(out_tokens), logprobs=np.asarray(logprobs),
+                            lengths=np.asarray(lengths), finished=np.asarray(done), prompt_length=length,
+                            prefill_s=prefilled - start, decode_s=finished - prefilled)

@@ -1,0 +1,207 @@
+"""ECoTPolicy on real checkpoints: a model memorised on two chains (so outputs are meaningful) and
+random ones; reuse modes, corrections, un-normalisation, unnorm_key errors, the LLM intervention."""
+
+import numpy as np
+import pytest
+
+from ecot_jax.checkpoints import load_checkpoint
+from ecot_jax.inference.generation import ChainGenerator, chain_before_action, high_level_prefix, split_action
+from ecot_jax.inference.intervention import LLMCorrector, extract_chain, intervention_prompt
+from ecot_jax.inference.policy import ECoTPolicy
+from ecot_jax.inference.random_checkpoint import demo_checkpoint
+from ecot_jax.inference.reuse import Async, EveryStep, Freeze
+from ecot_jax.text.actions import ActionTokenizer
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return demo_checkpoint()
+
+
+@pytest.fixture(scope="module")
+def base_policy(demo):
+    directory, _ = demo
+    return ECoTPolicy.from_checkpoint(directory, unnorm_key="bridge_orig", max_new_tokens=160)
+
+
+@pytest.fixture
+def make_policy(base_policy):
+    """Policies sharing one loaded model (and its compiled sampler), each with fresh episode state."""
+    return lambda reuse=EveryStep(), **kwargs: base_policy.with_options(reuse=reuse, **kwargs)
+
+
+def test_step_reproduces_memorised_chain_and_unnormalises_with_unnorm_key(demo, make_policy):
+    directory, examples = demo
+    policy = make_policy()
+    _, meta = load_checkpoint(directory)
+    stats = meta["norm_stats"]["bridge_orig"]["action"]
+    tokenizer = ActionTokenizer(base_vocab_size=1024)
+    for example in examples:
+        out = policy.step(example.image, example.instruction)
+        assert out.chain_text == example.chain
+        assert out.source == "full" and out.forced_prefix == "TASK:"
+        assert out.parsed.task == example.instruction and out.parsed.move is not None
+        assert out.parsed.gripper is not None and len(out.parsed.gripper) == 5
+        expected_ids = tokenizer.encode(np.array(example.normalized_action))
+        np.testing.assert_array_equal(out.action_ids, expected_ids)
+        assert out.action_valid
+        # The action is the 7 ids right before EOS (not the last 7 including EOS).
+        ids = out.generation.generated_ids
+        assert ids[-1] == 2 and ids[-8:-1].tolist() == expected_ids.tolist()
+        np.testing.assert_allclose(out.normalized_action, tokenizer.decode(expected_ids))
+        q01, q99 = np.array(stats["q01"]), np.array(stats["q99"])
+        real = 0.5 * (out.normalized_action + 1) * (q99 - q01) + q01
+        real[6] = out.normalized_action[6]  # the gripper dim is not normalised (mask False)
+        np.testing.assert_allclose(out.action, real, rtol=1e-5, atol=1e-7)
+        assert set(out.timings) == {"prefill_s", "decode_s", "total_s", "tokens"}
+        assert out.timings["tokens"] == len(ids)
+    # Another dataset's statistics give another real action for the same normalised one.
+    other = make_policy(unnorm_key="fractal20220817_data")
+    out_other = other.step(examples[0].image, examples[0].instruction)
+    policy.reset()
+    out = policy.step(examples[0].image, examples[0].instruction)
+    np.testing.assert_array_equal(out_other.normalized_action, out.normalized_action)
+    assert not np.allclose(out_other.action[:6], out.action[:6])
+
+
+def test_reference_eos_bug_is_an_option(demo, base_policy):
+    _, examples = demo
+    gen = base_policy.generator
+    buggy = ChainGenerator(gen.sampler, gen.tokenizer, prompt_style=gen.batcher.prompt_style,
+                           chain_layout=gen.chain_layout, eos_in_action=True)
+    [out] = buggy.generate(examples[0].image[None], [examples[0].instruction], ["TASK:"])
+    ids = out.generated_ids
+    assert out.action_ids.tolist() == ids[-7:].tolist() and out.action_ids[-1] == 2
+    assert not out.action_valid and any("not action tokens" in p for p in out.problems)
+
+
+def test_unnorm_key_missing_or_unknown_lists_the_available_keys(demo):
+    directory, _ = demo
+    with pytest.raises(ValueError, match=r"pass unnorm_key= one of \['bridge_orig', 'fractal20220817_data'\]"):
+        ECoTPolicy.from_checkpoint(directory)
+    with pytest.raises(ValueError, match=r"'bridgee' is not in the norm_stats.*\['bridge_orig', 'fractal20220817_data'\]"):
+        ECoTPolicy.from_checkpoint(directory, unnorm_key="bridgee")
+
+
+def test_freeze_mode_regenerates_every_n_steps_and_forces_the_high_level_prefix(demo, make_policy):
+    directory, examples = demo
+    example = examples[0]
+    policy = make_policy(reuse=Freeze(every=3))
+    outs = [policy.step(example.image, example.instruction) for _ in range(4)]
+    assert [o.source for o in outs] == ["full", "frozen", "frozen", "full"]
+    frozen = high_level_prefix(example.chain)
+    assert frozen.endswith("SUBTASK: grasp the cup MOVE REASONING:")
+    assert outs[1].forced_prefix == outs[2].forced_prefix == frozen
+    # Forced steps generate only the low-level part: fewer tokens, same memorised chain.
+    assert outs[1].chain_text == example.chain and outs[1].timings["tokens"] < outs[0].timings["tokens"]
+    np.testing.assert_array_equal(outs[1].action_ids, outs[0].action_ids)
+    policy.reset()
+    assert policy.step(example.image, example.instruction).source == "full"
+
+
+def test_human_correction_is_held_for_k_steps(demo, make_policy):
+    directory, examples = demo
+    example = examples[0]
+    policy = make_policy()
+    new_high_level = "TASK: put the cup in the bowl PLAN: push the bowl, grasp the cup SUBTASK REASONING: x SUBTASK: push the bowl"
+    policy.correct(new_high_level, hold_steps=2, scope="high_level")
+    outs = [policy.step(example.image, example.instruction) for _ in range(3)]
+    assert [o.source for o in outs] == ["corrected", "corrected", "full"]
+    assert outs[0].forced_prefix == new_high_level + " MOVE REASONING:"
+    assert outs[0].chain_text.startswith(new_high_level + " MOVE REASONING:")
+    assert outs[2].chain_text == example.chain
+    # A whole-chain correction: only the action is generated.
+    edited = example.chain.replace("move left", "move right")
+    policy.correct(edited, hold_steps=1, scope="chain")
+    out = policy.step(example.image, example.instruction)
+    assert out.chain_text == edited and out.parsed.move == "move right"
+    assert out.timings["tokens"] <= 10 and out.action_ids.shape == (7,)
+    with pytest.raises(ValueError, match="starts with 'TASK:'"):
+        policy.correct("PLAN: nothing", hold_steps=1)
+    with pytest.raises(ValueError, match="scope 'all'"):
+        policy.correct(example.chain, hold_steps=1, scope="all")
+
+
+def test_async_mode_reuses_the_newest_background_chain(demo, make_policy):
+    directory, examples = demo
+    example = examples[1]
+    policy = make_policy(reuse=Async())
+    try:
+        first = policy.step(example.image, example.instruction)
+        assert first.source == "full" and first.chain_text == example.chain
+        assert policy.background.wait_for_new(1, timeout_s=300)
+        second = policy.step(example.image, example.instruction)
+        assert second.source == "async"
+        assert second.forced_prefix == high_level_prefix(example.chain)
+        assert second.chain_text == example.chain
+    finally:
+        policy.close()
+
+
+def test_llm_intervention_with_a_pluggable_client(demo, make_policy):
+    directory, examples = demo
+    example = examples[0]
+    policy = make_policy()
+    policy.step(example.image, example.instruction)
+    prompts = []
+    corrected = example.chain.replace("PLAN: grasp the cup", "PLAN: grasp the cup from the right")
+
+    def client(prompt):
+        prompts.append(prompt)
+        return f"Here is the corrected reasoning:\n```\n{corrected}\n```"
+
+    result = LLMCorrector(client).apply(policy, "grasp it from the right", hold_steps=1, scope="high_level")
+    assert result == corrected
+    assert example.chain in prompts[0] and "grasp it from the right" in prompts[0] and example.instruction in prompts[0]
+    out = policy.step(example.image, example.instruction)
+    assert out.source == "corrected" and out.chain_text.startswith(high_level_prefix(corrected))
+    with pytest.raises(ValueError, match="holds no chain"):
+        LLMCorrector(lambda p: "I cannot help").apply(policy, "x", hold_steps=1)
+    assert "VISIBLE OBJECTS:" in intervention_prompt("t", example.chain, "f")
+    assert extract_chain("ok TASK: a PLAN: b") == "TASK: a PLAN: b"
+
+
+def test_split_action_and_chain_helpers():
+    tok = ActionTokenizer(base_vocab_size=1024)
+    acts = list(range(900, 907))
+    ids, valid, problems = split_action([5, 6, *acts, 2], 2, True, tok)
+    assert ids.tolist() == acts and valid and not problems
+    ids, valid, problems = split_action([5, 6, *acts, 2], 2, True, tok, eos_in_action=True)
+    assert ids.tolist() == [*acts[1:], 2] and not valid
+    ids, valid, problems = split_action([900, 2], 2, True, tok)
+    assert not valid and "only 1 tokens" in problems[0]
+    ids, valid, problems = split_action([5, *acts], 2, False, tok)
+    assert ids.tolist() == acts and not valid and "no EOS" in problems[0]
+    assert chain_before_action("TASK: a ACTION: \ue000") == "TASK: a"
+    assert high_level_prefix("PLAN: p MOVE: m") is None
+    assert high_level_prefix("TASK: t PLAN: p MOVE: m") == "TASK: t PLAN: p MOVE:"
+
+
+@pytest.mark.parametrize("layout", ["none", "released"])
+def test_imported_hf_checkpoints_openvla_action_only_and_ecot(tmp_path, layout):
+    from ecot_jax.hf import import_hf_checkpoint
+    from ecot_jax.text.tokenizer import metaspace_id
+    from hf_fixtures import random_hf_tensors, tiny_hf_vla_config, write_hf_checkpoint
+
+    cfg = tiny_hf_vla_config(image_size=56)
+    hf_dir = write_hf_checkpoint(tmp_path / "hf", cfg, random_hf_tensors(cfg, seed=1), dtype="float32", num_shards=1)
+    style = "pure" if layout == "none" else "vicuna"
+    import_hf_checkpoint(hf_dir, tmp_path / "ck", prompt_style=style, chain_layout=layout, show_progress=False)
+    # One dataset in norm_stats: used without unnorm_key, as OpenVLA does.
+    policy = ECoTPolicy.from_checkpoint(tmp_path / "ck", max_new_tokens=None if layout == "none" else 12)
+    assert policy.unnorm_key == "bridge_orig"
+    image = np.random.default_rng(0).integers(0, 256, (256, 256, 3), dtype=np.uint8)
+    out = policy.step(image, "pick up the cup")
+    assert out.action.shape == (7,) and out.action.dtype == np.float32
+    prompt = policy.generator.prompt_ids(["pick up the cup"], [policy.generator.full_prefix])[0]
+    if layout == "none":
+        # OpenVLA: the prompt ends with the lone "▁" and the answer is 7 action tokens + EOS.
+        assert prompt[-1] == metaspace_id(policy.generator.tokenizer)
+        assert out.chain_text == "" and out.timings["tokens"] <= 8
+        with pytest.raises(ValueError, match="needs a reasoning checkpoint"):
+            policy.with_options(reuse=Freeze(5))
+        with pytest.raises(ValueError, match="generates no reasoning"):
+            policy.correct("TASK: x", hold_steps=1)
+    else:
+        assert "ASSISTANT:" in policy.generator.tokenizer.decode(prompt) and out.chain_text.startswith("TASK:")
+        assert out.timings["tokens"] == 12  # a random model never stops: the budget ends the row
