@@ -253,25 +253,32 @@ def make_episodes(name: str, seed: int = 0) -> list[dict]:
     return episodes
 
 
-def _builder_class(name: str, version: str, features: F.FeaturesDict, episodes: list[dict]):
+def _builder_class(name: str, version: str, features: F.FeaturesDict, episodes: list[dict],
+                   disable_shuffling: bool = False):
     def body(namespace):
         namespace["name"] = name
         namespace["VERSION"] = tfds.core.Version(version)
-        namespace["_info"] = lambda self: tfds.core.DatasetInfo(builder=self, features=features)
+        namespace["_info"] = lambda self: tfds.core.DatasetInfo(builder=self, features=features,
+                                                                disable_shuffling=disable_shuffling)
         namespace["_split_generators"] = lambda self, dl_manager: {"train": self._generate_examples()}
         namespace["_generate_examples"] = lambda self: ((f"episode_{i}", ep) for i, ep in enumerate(episodes))
 
     return types.new_class(f"Fixture_{name}", (tfds.core.GeneratorBasedBuilder,), {"skip_registration": True}, body)
 
 
-def write_fixture(name: str, data_dir: str, seed: int = 0, episodes: list[dict] | None = None) -> list[dict]:
-    """Writes `data_dir/<name>/<version>/` and returns the raw episodes written."""
+def write_fixture(name: str, data_dir: str, seed: int = 0, episodes: list[dict] | None = None,
+                  disable_shuffling: bool = False) -> list[dict]:
+    """Writes `data_dir/<name>/<version>/` and returns the raw episodes written.
+
+    `disable_shuffling=True` writes an ordered build, as some real RLDS conversions are.
+    """
     version, step_features, metadata_features = SCHEMAS[name]
     top = {"steps": F.Dataset(step_features)}
     if metadata_features is not None:
         top["episode_metadata"] = F.FeaturesDict(metadata_features)
     episodes = make_episodes(name, seed) if episodes is None else episodes
-    builder = _builder_class(name, version, F.FeaturesDict(top), episodes)(data_dir=str(data_dir))
+    builder = _builder_class(name, version, F.FeaturesDict(top), episodes,
+                             disable_shuffling)(data_dir=str(data_dir))
     builder.download_and_prepare(
         download_config=tfds.download.DownloadConfig(download_mode=tfds.GenerateMode.REUSE_DATASET_IF_EXISTS)
     )

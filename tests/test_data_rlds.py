@@ -263,6 +263,15 @@ def test_shards_partition_the_split(root):
         make_trajectory_dataset("dobbe", str(path), train=True, shard_index=2, num_shards=2)
 
 
+def test_ordered_builds_are_read_in_order_even_when_training_asks_for_shuffled_parallel_reads(tmp_path):
+    # TFDS refuses file shuffling and interleaved reads of a `disable_shuffling` build: the reader
+    # must fall back to one ordered read instead of failing.
+    written = rf.write_fixture("dobbe", str(tmp_path), disable_shuffling=True)
+    trajectories, _ = _trajectories("dobbe", tmp_path, train=True, shuffle_files=True, num_parallel_reads=4)
+    read = [t["task"]["language_instruction"][0].decode() for t in trajectories]
+    assert read == [ep["steps"][0]["language_instruction"] for ep in written]  # the written order
+
+
 def test_subsample_keeps_a_subset_of_frames_in_training_only(root):
     path, _ = root
     sub, _ = _trajectories("bridge_orig", path, train=True, subsample_length=2, seed=3)

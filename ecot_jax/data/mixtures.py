@@ -280,13 +280,10 @@ def make_robot_frames(mixture: Mixture, tfds_dir: str, *, train: bool, seed: int
             except FileNotFoundError as error:
                 raise FileNotFoundError(
                     f"mixture {mixture.name!r} needs dataset {entry.rlds_name!r}: {error}") from None
-    statistics, ordered = {}, {}
+    statistics = {}
     for name, builder in builders.items():  # sizes first: they set the shares, the shares the threads
-        # TFDS refuses parallel file reads of a build written with `disable_shuffling`.
-        ordered[name] = bool(getattr(getattr(builder, "info", None), "disable_shuffling", False))
-        statistics[name] = rlds.dataset_statistics(
-            builder, get_dataset_spec(name), statistics_dir=statistics_dir,
-            num_parallel_reads=1 if ordered[name] else 4)
+        statistics[name] = rlds.dataset_statistics(builder, get_dataset_spec(name),
+                                                   statistics_dir=statistics_dir)
     num_transitions = {entry.name: int(statistics[entry.rlds_name]["num_transitions"])
                        for entry in mixture.entries}
     shares = sample_shares(mixture.entries, num_transitions, pinned_shares)
@@ -299,8 +296,7 @@ def make_robot_frames(mixture: Mixture, tfds_dir: str, *, train: bool, seed: int
             statistics_dir=statistics_dir, normalization=normalization,
             action_window=action_window, future_action_horizon=future_action_horizon,
             statistics=statistics[entry.rlds_name],
-            num_parallel_reads=1 if ordered[entry.rlds_name] else dataset_threads,
-            shuffle_files=train and not ordered[entry.rlds_name],
+            num_parallel_reads=dataset_threads, shuffle_files=train,
             num_parallel_calls=dataset_threads, seed=seed,
         )
         if train:

@@ -166,6 +166,11 @@ def read_trajectories(
     seed: int | None = None,
 ) -> tf.data.Dataset:
     """Restructured, un-normalised trajectories of one split."""
+    if getattr(builder.info, "disable_shuffling", False):
+        # A build written with `disable_shuffling` has a fixed episode order: TFDS refuses both
+        # file shuffling and interleaved reads of it, so read it in order, one file at a time
+        # (the frame shuffle buffer downstream still mixes it).
+        shuffle_files, num_parallel_reads = False, 1
     read_config = tfds.ReadConfig(
         skip_prefetch=True,
         try_autocache=False,  # keep RAM predictable: never cache whole builds in memory
