@@ -1,0 +1,23 @@
+"""ECoT on the OXE mixture from OpenVLA-7B (REFERENCE 5): Bridge-ECoT pinned at 13% of robot
+samples, robot : vision-language 3:1, AdamW lr 2e-5 constant, wd 0, clip 1.0, 20k steps.
+
+    python train.py --config=configs/finetune_oxe.py:tiny --workdir=runs/tiny   # CPU, minutes
+    python train.py --config=configs/finetune_oxe.py --workdir=runs/oxe          # the real run
+"""
+
+from ecot_jax.training import config_defaults
+
+
+def get_config(variant: str = ""):
+    config = config_defaults.base_config()
+    config.name = "finetune_oxe"
+    config.num_steps = 20_000
+    config.init_checkpoint = "data/checkpoints/openvla-7b"
+    config.data.mixture = "oxe_magic_soup_plus_minus_ecot"
+    config.data.pinned_shares = {"bridge_ecot": 0.13}
+    config.data.vlm_json = "data/llava/llava_v1_5_mix665k.json"
+    config.data.vlm_image_root = "data/llava/images"
+    config.data.robot_fraction = 0.75
+    config.data.global_batch_size = 256
+    return config_defaults.apply_variant(config, variant, tiny_mixture="synthetic_oxe_ecot",
+                                         tiny_pinned_shares={"bridge_ecot": 0.13})

@@ -1,0 +1,186 @@
+"""The shared training config: one `base_config()` that every file under `configs/` starts from.
+
+Owns the names and defaults of every training setting, the `tiny` / `7b` variant switches and
+the check that a real run's files exist. A config file only states what differs from here:
+
+>>> config = base_config()
+>>> config.optimizer.learning_rate, config.optimizer.clip_norm, config.mesh.fsdp
+(2e-05, 1.0, -1)
+>>> tiny = apply_variant(base_config(), "tiny")
+>>> tiny.model.size, tiny.data.root, tiny.data.mixture
+('tiny', 'data/synthetic', 'synthetic_oxe_ecot')
+"""
+
+from __future__ import annotations
+
+import os
+
+import ml_collections
+
+SYNTHETIC_ROOT = "data/synthetic"
+VARIANTS = ("tiny", "7b")
+
+
+def base_config() -> ml_collections.ConfigDict:
+    """The paper's ECoT recipe on the real data (REFERENCE 5): lr 2e-5 constant, wd 0, clip 1."""
+    c = ml_collections.ConfigDict()
+    c.name = "ecot"
+    c.seed = 42
+    c.num_steps = 20_000
+    c.variant = ""  # "", "tiny" or "7b"; set by `apply_variant`
+
+    # Model: a named size from ecot_jax.models.configs; `init_checkpoint` is an ecot-jax checkpoint
+    # dir (`python -m ecot_jax.hf import ...`) or "" for a random init.
+    c.model = ml_collections.ConfigDict()
+    c.model.size = "7b"
+    c.model.dtype = "bfloat16"  # compute dtype; master params stay float32
+    c.model.param_dtype = "float32"
+    c.model.remat_policy = "nothing_saveable"
+    c.init_checkpoint = "data/checkpoints/openvla-7b"
+    c.init_checkpoint_source = "the OpenVLA-7B Hugging Face checkpoint imported with `python -m ecot_jax.hf import`"
+    # Tokenizer dir; "" = the `tokenizer/` folder of `init_checkpoint`.
+    c.tokenizer = ""
+    c.supervise_prompt = False  # True = the reference ECoT behaviour (embodied-CoT issue #32)
+
+    c.data = ml_collections.ConfigDict()
+    c.data.root = "data/tensorflow_datasets"
+    c.data.mixture = "bridge_ecot"
+    c.data.pinned_shares = ml_collections.ConfigDict()  # e.g. {"bridge_ecot": 0.13}
+    c.data.reasoning_json = "data/embodied_features_bridge.json"
+    c.data.vlm_json = ""  # "" = no vision-language co-training
+    c.data.vlm_image_root = ""
+    c.data.robot_fraction = 1.0  # 0.75 = robot : vision-language 3:1 in every batch
+    c.data.global_batch_size = 256
+    c.data.max_tokens = 512
+    c.data.shuffle_buffer = 256_000
+    c.data.image_augmentation = False
+    c.data.num_threads = 16
+    c.data.chain_layout = "released"
+    c.data.reasoning_dropout = 0.0
+    c.data.prompt_style = "pure"
+    c.data.action_window = 1
+    c.data.future_action_horizon = 0
+
+    c.optimizer = ml_collections.ConfigDict()
+    c.optimizer.learning_rate = 2e-5
+    c.optimizer.schedule = "constant"  # "constant" | "cosine" | "linear"
+    c.optimizer.warmup_steps = 0
+    c.optimizer.weight_decay = 0.0
+    c.optimizer.b1 = 0.9
+    c.optimizer.b2 = 0.999
+    c.optimizer.eps = 1e-8
+    c.optimizer.clip_norm = 1.0
+    c.optimizer.frozen = ()  # top-level param names kept fixed, e.g. ("dino", "siglip")
+    c.optimizer.grad_accum_steps = 1
+
+    c.mesh = ml_collections.ConfigDict()
+    c.mesh.data = 1
+    c.mesh.fsdp = -1  # -1 = all remaining devices
+    c.mesh.min_shard_elements = 2**14  # smaller arrays stay replicated
+
+    # The data stream restarts with a seed of (seed, step) at every multiple of this (0 = at every
+    # checkpoint); a resume between restarts skips the batches since the last one on the host.
+    c.data_restart_every = 0
+
+    c.checkpoint = ml_collections.ConfigDict()
+    c.checkpoint.every = 1000
+    c.checkpoint.max_to_keep = 3
+    c.checkpoint.keep_every = 10_000  # also keep every multiple of this forever (0 = off)
+    c.checkpoint.async_save = True
+
+    c.logging = ml_collections.ConfigDict()
+    c.logging.every = 50
+    c.logging.tensorboard = True
+    c.logging.wandb = False
+    c.logging.wandb_project = "ecot-jax"
+    c.logging.peak_tflops_per_device = 0.0  # 0 = look up the device kind, else measure a matmul
+    return c
+
+
+def bridge_recipe(name: str) -> ml_collections.ConfigDict:
+    """The paper's Bridge runs: from the base Prismatic VLM, Bridge only, batch 256, 80k steps."""
+    config = base_config()
+    config.name = name
+    config.num_steps = 80_000
+    config.init_checkpoint = "data/checkpoints/prismatic-dinosiglip-224px-7b"
+    config.init_checkpoint_source = ("the base Prismatic VLM (dinosiglip-224px + Llama-2-7B) "
+                                     "imported with `python -m ecot_jax.hf import`")
+    config.data.mixture = "bridge_ecot"
+    config.data.global_batch_size = 256
+    return config
+
+
+def apply_variant(config: ml_collections.ConfigDict, variant: str | None, *,
+                  tiny_mixture: str = "synthetic_oxe_ecot",
+                  tiny_pinned_shares: dict[str, float] | None = None) -> ml_collections.ConfigDict:
+    """`tiny`: the tiny model on the synthetic world (minutes on 2 CPU cores); `7b`: OpenVLA-7B size.
+
+    `tiny_mixture` / `tiny_pinned_shares` name the synthetic stand-ins of the real mixture.
+    """
+    variant = variant or ""
+    if variant not in ("",) + VARIANTS:
+        raise ValueError(f"unknown config variant {variant!r}; choose one of {VARIANTS} or none for the real run")
+    config.variant = variant
+    if variant == "7b":
+        config.model.size = "7b"
+    if variant == "tiny":
+        config.model.size = "tiny"
+        config.model.remat_policy = "none"
+        config.init_checkpoint = ""  # random init unless one is given on the command line
+        config.tokenizer = f"{SYNTHETIC_ROOT}/tokenizer"
+        config.num_steps = 200
+        data = config.data
+        data.root = SYNTHETIC_ROOT
+        data.mixture = tiny_mixture
+        data.pinned_shares = ml_collections.ConfigDict(dict(tiny_pinned_shares or {}))
+        data.reasoning_json = f"{SYNTHETIC_ROOT}/embodied_features_bridge.json"
+        if data.vlm_json:
+            data.vlm_json = f"{SYNTHETIC_ROOT}/vlm/llava_synthetic.json"
+            data.vlm_image_root = f"{SYNTHETIC_ROOT}/vlm/images"
+        data.global_batch_size = 16
+        data.max_tokens = min(data.max_tokens, 256)  # the longest synthetic ECoT rows are ~180 tokens
+        data.shuffle_buffer = 1000
+        data.num_threads = 2
+        config.optimizer.learning_rate = 1e-3
+        config.optimizer.warmup_steps = 10
+        config.checkpoint.every = 100
+        config.checkpoint.max_to_keep = 2
+        config.checkpoint.keep_every = 0
+        config.logging.every = 10
+    return config
+
+
+def uses_synthetic_data(config: ml_collections.ConfigDict) -> bool:
+    """True when the mixture reads the generated synthetic world (generated on first use)."""
+    from ecot_jax.data.mixtures import get_mixture  # TensorFlow-heavy: only when a run starts
+    return get_mixture(config.data.mixture).synthetic
+
+
+def required_files(config: ml_collections.ConfigDict) -> list[tuple[str, str]]:
+    """(path, where it comes from) for every file the run reads before it starts."""
+    needed = [(config.data.root, "the RLDS/TFDS builds of the mixture's datasets (Open X-Embodiment, see data/README.md)")]
+    if config.data.reasoning_json:
+        needed.append((config.data.reasoning_json,
+                       "the ECoT reasoning file embodied_features_bridge.json (Embodied-CoT/embodied_features_bridge on Hugging Face)"))
+    if config.data.vlm_json:
+        needed.append((config.data.vlm_json, "the LLaVA-v1.5 co-training conversations (llava_v1_5_mix665k.json)"))
+        needed.append((config.data.vlm_image_root, "the LLaVA-v1.5 co-training images"))
+    if config.init_checkpoint:
+        needed.append((config.init_checkpoint, config.init_checkpoint_source))
+    if config.tokenizer:
+        needed.append((config.tokenizer, "a Hugging Face tokenizer dir (the `tokenizer/` folder of an imported checkpoint)"))
+    return needed
+
+
+def check_required_files(config: ml_collections.ConfigDict, config_name: str = "the config") -> None:
+    """Raise FileNotFoundError naming every missing file, its source and the `:tiny` escape hatch."""
+    if uses_synthetic_data(config):
+        return  # generated on first use by the trainer
+    missing = [(path, source) for path, source in required_files(config) if not os.path.exists(path)]
+    if missing:
+        lines = "\n".join(f"  - {path}: {source}" for path, source in missing)
+        raise FileNotFoundError(
+            f"{config_name} is a real run and these files are missing:\n{lines}\n"
+            f"Put them there, point the config at them (e.g. --config.data.root=..., "
+            f"--config.init_checkpoint=...), or run the `:tiny` variant "
+            f"(--config={config_name}:tiny), which needs none of them.")

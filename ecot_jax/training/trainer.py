@@ -1,0 +1,285 @@
+"""The training loop: inputs, state (resume > init checkpoint > random), data, steps, logs, saves.
+
+    result = train(get_config("tiny"), workdir="runs/tiny")   # what `train.py` runs
+    result.step, result.metrics["loss"]
+
+Owns the run's life cycle and its guarantees:
+- resume: a workdir with checkpoints continues from its latest complete step (orbax only lists
+  finalised steps, so a `kill -9` mid-save loses at most the steps since the last checkpoint);
+- determinism: the data stream restarts every `data_restart_every` steps (default: at every
+  checkpoint) with a seed made from (seed, step), in an uninterrupted run too; a resume at step k
+  restarts at the last restart point and skips the batches since on the host, so it sees
+  exactly the batches of the uninterrupted run and reaches the same params at the same step;
+- SIGTERM (pre-emption): finish the current step, save, exit cleanly;
+- a NaN/Inf loss stops the run with `NonFiniteLossError` before anything after it is saved.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import threading
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+from jax.experimental import multihost_utils
+
+from ecot_jax.checkpoints import Checkpointer, load_checkpoint
+from ecot_jax.models.configs import VLAConfig, get_model_config
+from ecot_jax.models.vla import VLA
+from ecot_jax.text.actions import ActionTokenizer
+from ecot_jax.text.batches import TokenBatcher
+from ecot_jax.text.tokenizer import load_tokenizer
+from ecot_jax.training import config_defaults, flops, mesh as mesh_lib, optimizer as optimizer_lib
+from ecot_jax.training import train_step as step_lib
+from ecot_jax.training.metric_logging import MetricLogger
+from ecot_jax.training.metrics import MetricAccumulator, host_value
+
+TOWERS = ("dino", "siglip")
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss became NaN or Inf; the run stopped and kept its last good checkpoint."""
+
+
+@dataclasses.dataclass
+class TrainResult:
+    step: int                      # the last step trained (== num_steps unless stopped early)
+    metrics: dict[str, float]      # the last logged metrics
+    stopped_by_signal: bool
+    workdir: str
+
+
+def data_seed(seed: int, step: int) -> int:
+    """The data stream's seed after a restart at `step` (a hash, so runs never share streams)."""
+    return int(np.random.SeedSequence([int(seed), int(step)]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def _jsonable(tree: Any) -> Any:
+    if isinstance(tree, dict):
+        return {str(k): _jsonable(v) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return [_jsonable(v) for v in tree]
+    if isinstance(tree, (np.ndarray, np.generic)):
+        return tree.tolist()
+    return tree
+
+
+def prepare_inputs(config: ml_collections.ConfigDict, config_name: str) -> None:
+    """Generate the synthetic world if the run uses it; otherwise fail early on missing files."""
+    if config_defaults.uses_synthetic_data(config):
+        from ecot_jax.data.synthetic import ensure_synthetic
+        ensure_synthetic(config.data.root)
+    config_defaults.check_required_files(config, config_name)
+
+
+def model_config(config: ml_collections.ConfigDict) -> VLAConfig:
+    """The init checkpoint's model (if any) else the named size, with the run's dtypes and remat."""
+    if config.init_checkpoint:
+        with Checkpointer(config.init_checkpoint) as checkpoint:
+            meta = checkpoint.read_meta()
+        base = VLAConfig.from_dict(meta["model"])
+    else:
+        base = get_model_config(config.model.size)
+    return base.replace(dtype=config.model.dtype, param_dtype=config.model.param_dtype,
+                        remat_policy=config.model.remat_policy)
+
+
+def tokenizer_dir(config: ml_collections.ConfigDict) -> str:
+    if config.tokenizer:
+        return config.tokenizer
+    if config.init_checkpoint:
+        return os.path.join(config.init_checkpoint, "tokenizer")
+    raise ValueError("config.tokenizer is empty and there is no config.init_checkpoint to take the tokenizer from")
+
+
+def _with_shardings(shapes: Any, shardings: Any) -> Any:
+    return jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings)
+
+
+class _SignalFlag:
+    """Set by SIGTERM; the loop saves and exits at the next step boundary."""
+
+    def __init__(self):
+        self.raised = False
+        self._previous = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():  # signal handlers live there only
+            self._previous = signal.signal(signal.SIGTERM, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        self.raised = True
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+
+    def any_process(self) -> bool:
+        if jax.process_count() == 1:
+            return self.raised
+        return bool(np.any(multihost_utils.process_allgather(np.array(self.raised))))
+
+
+def _check_finite(step: int, metrics: dict, checkpointer: Checkpointer) -> None:
+    """Stops the run if the step's loss, grad norm or updated params are NaN / Inf."""
+    pairs = {k: host_value(metrics[k]) for k in ("loss", "grad_norm", "param_norm")}
+    loss_sum, count = (float(x) for x in pairs["loss"])
+    values = {"loss": loss_sum / max(count, 1), "grad norm": float(pairs["grad_norm"][0]),
+              "param norm": float(pairs["param_norm"][0])}
+    bad = {name: value for name, value in values.items() if not np.isfinite(value)}
+    if bad:
+        checkpointer.wait()
+        last = checkpointer.latest_step()
+        kept = (f"the last good checkpoint, step {last}, is kept in {checkpointer.directory}" if last is not None
+                else f"no checkpoint had been written yet in {checkpointer.directory}")
+        raise NonFiniteLossError(
+            f"non-finite {', '.join(f'{k} {v}' for k, v in bad.items())} at step {step}: training stopped and nothing after the divergence was "
+            f"saved; {kept}. Lower config.optimizer.learning_rate, add warm-up (config.optimizer.warmup_steps) "
+            "or check the data; rerunning in the same workdir resumes from that checkpoint.")
+
+
+def train(config: ml_collections.ConfigDict, workdir: str, config_name: str = "the config") -> TrainResult:
+    """Runs (or resumes) `config` in `workdir` until `config.num_steps`."""
+    with _SignalFlag() as sigterm:  # from the very start: a SIGTERM during start-up is honoured too
+        return _train(config, os.path.abspath(workdir), config_name, sigterm)
+
+
+def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, sigterm: "_SignalFlag") -> TrainResult:
+    prepare_inputs(config, config_name)
+    mesh = mesh_lib.mesh_from_config(config.mesh)
+    vla_config = model_config(config)
+    model = VLA(vla_config)
+    tokenizer = load_tokenizer(tokenizer_dir(config))
+    action_tokenizer = ActionTokenizer.for_tokenizer(tokenizer)
+    batcher = TokenBatcher(tokenizer, int(config.data.max_tokens), config.data.prompt_style, action_tokenizer,
+                           supervise_prompt=bool(config.supervise_prompt))
+
+    params_shape = step_lib.params_shape(model)
+    tx, schedule = optimizer_lib.make_optimizer(config.optimizer, int(config.num_steps), params_shape)
+    shape = step_lib.state_shape(model, tx, params_shape)
+    shardings = step_lib.state_shardings(shape, mesh, int(config.mesh.min_shard_elements))
+    frozen = tuple(config.optimizer.frozen)
+    trainable = optimizer_lib.trainable_mask(params_shape, frozen)
+
+    checkpointer = Checkpointer(workdir, max_to_keep=int(config.checkpoint.max_to_keep) or None,
+                                keep_every=int(config.checkpoint.keep_every) or None,
+                                async_save=bool(config.checkpoint.async_save))
+    resume_step = checkpointer.latest_step()
+    if resume_step is not None:
+        _, params, opt_state, _ = checkpointer.restore(
+            resume_step, params_target=_with_shardings(shape.params, shardings.params),
+            opt_state_target=_with_shardings(shape.opt_state, shardings.opt_state))
+        state = step_lib.TrainState(step=jax.device_put(jnp.int32(resume_step), shardings.step),
+                                    params=params, opt_state=opt_state)
+        source = f"resumed from step {resume_step} of {workdir}"
+    elif config.init_checkpoint:
+        params, _ = load_checkpoint(config.init_checkpoint,
+                                    params_target=_with_shardings(shape.params, shardings.params))
+        state = step_lib.init_state(model, tx, jax.random.key(config.seed), shardings, params=params)
+        source = f"initialised from {config.init_checkpoint}"
+    else:
+        state = step_lib.init_state(model, tx, jax.random.key(config.seed), shardings)
+        source = f"random init (seed {config.seed})"
+    start_step = resume_step or 0
+    if jax.process_index() == 0 and not checkpointer.tokenizer_dir.exists():
+        checkpointer.save_tokenizer(tokenizer)
+
+    from ecot_jax.data.loader import make_loader
+
+    restart_every = int(config.data_restart_every) or int(config.checkpoint.every)
+
+    def open_loader(step: int):
+        """The stream as it is at `step`: restarted at the last restart point, then skipped ahead."""
+        restart = step // restart_every * restart_every
+        loader = make_loader(config.data, batcher, mesh, seed=data_seed(config.seed, restart), train=True)
+        host_batches = loader.host_batches()
+        for _ in range(step - restart):  # host-side only: no device transfer for skipped batches
+            next(host_batches)
+        return loader
+
+    loader = open_loader(start_step)
+    batches = iter(loader)
+    step_fn = step_lib.make_train_step(model, tx, schedule, mesh, shardings,
+                                       grad_accum_steps=int(config.optimizer.grad_accum_steps),
+                                       num_datasets=len(loader.dataset_names), action_tokenizer=action_tokenizer,
+                                       trainable=trainable)
+    meta = {"model": vla_config.to_dict(), "prompt_style": config.data.prompt_style,
+            "chain_layout": config.data.chain_layout, "norm_stats": _jsonable(loader.dataset_statistics),
+            "config": json.loads(config.to_json_best_effort()), "source": f"train.py {config.name} ({source})"}
+
+    num_steps = int(config.num_steps)
+    logger = MetricLogger(config, os.path.join(workdir, "logs"), start_step=start_step, num_steps=num_steps)
+    logger.message(f"{config.name}: {source}; mesh {dict(mesh.shape)}; {num_steps} steps; workdir {workdir}")
+    peak, peak_source = flops.peak_tflops_per_device(float(config.logging.peak_tflops_per_device))
+    total_peak = peak * (1 if jax.devices()[0].platform == "cpu" else jax.device_count())  # CPU: one shared pool
+    accumulator, last_metrics = MetricAccumulator(), {}
+    step, previous_metrics, stopped = start_step, None, False
+    interval_start, interval_steps = None, 0
+    batch_size = int(config.data.global_batch_size)
+
+    last_saved = [resume_step]
+
+    def save(at_step: int) -> None:
+        if last_saved[0] != at_step:
+            checkpointer.save(at_step, state.params, dict(meta), state.opt_state, force=True)
+            last_saved[0] = at_step
+
+    try:
+        while step < num_steps:
+            if sigterm.any_process():
+                logger.message(f"SIGTERM: saving step {step} and exiting")
+                save(step)
+                stopped = True
+                break
+            batch = next(batches)
+            state, metrics = step_fn(state, batch)
+            step += 1
+            accumulator.add(metrics)
+            if previous_metrics is not None:  # one step behind, so the host never stalls the device
+                _check_finite(step - 1, previous_metrics, checkpointer)
+            previous_metrics = metrics
+            if interval_start is None:  # the first step compiles (or follows a restart): clock from its end
+                jax.block_until_ready(metrics)
+                interval_start, interval_steps = time.perf_counter(), 0
+            else:
+                interval_steps += 1
+            logger.advance(step)
+            is_last = step == num_steps
+            if step % int(config.logging.every) == 0 or is_last:
+                _check_finite(step, previous_metrics, checkpointer)
+                summary = accumulator.summary(loader.dataset_names)
+                if interval_steps:
+                    elapsed = time.perf_counter() - interval_start
+                    step_time = elapsed / interval_steps
+                    text_len = int(batch["tokens"].shape[1])
+                    examples_per_s = batch_size / step_time
+                    summary.update(step_time=step_time, examples_per_s=examples_per_s,
+                                   tokens_per_s=summary.get("tokens_per_batch", 0.0) / step_time,
+                                   mfu=flops.train_flops_per_example(vla_config, text_len, set(TOWERS) <= set(frozen))
+                                   * examples_per_s / (total_peak * 1e12))
+                interval_start, interval_steps = time.perf_counter(), 0
+                logger.log(step, summary)
+                last_metrics = summary
+            if step % int(config.checkpoint.every) == 0 or is_last:
+                _check_finite(step, previous_metrics, checkpointer)
+                save(step)
+            if step % restart_every == 0 and not is_last:  # restart as a resume from here would
+                loader.close()
+                loader = open_loader(step)
+                batches = iter(loader)
+                interval_start, interval_steps = None, 0  # throughput counts training, not restarts
+    finally:
+        loader.close()
+        checkpointer.wait()
+        checkpointer.close()
+        logger.close()
+    logger.message(f"done at step {step}; MFU peak: {peak:.3g} TFLOP/s per device ({peak_source})")
+    return TrainResult(step=step, metrics=last_metrics, stopped_by_signal=stopped, workdir=workdir)

@@ -1,0 +1,98 @@
+"""Every training config and variant builds: the ConfigDict, its model config, the param and
+optimizer-state shapes (eval_shape: the 7B never allocates) and their FSDP shardings; a real run
+with missing files names them, their source and the `:tiny` variant."""
+
+import importlib.util
+import os
+
+import jax
+import pytest
+
+from ecot_jax.models import VLA, get_model_config
+from ecot_jax.training import config_defaults, mesh as mesh_lib, optimizer, train_step as ts
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CONFIGS = ("finetune_oxe", "bridge_ecot", "openvla_bridge", "naive_cot")
+
+
+def load(name: str, variant: str = ""):
+    spec = importlib.util.spec_from_file_location(f"config_{name}", os.path.join(ROOT, "configs", f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config(variant)
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+@pytest.mark.parametrize("variant", ["", "tiny", "7b"])
+def test_config_variant_builds_model_and_sharded_state_shapes(name, variant):
+    config = load(name, variant)
+    assert config.variant == variant
+    model_config = get_model_config(config.model.size).replace(remat_policy=config.model.remat_policy)
+    model = VLA(model_config)
+    params = ts.params_shape(model)
+    tx, _ = optimizer.make_optimizer(config.optimizer, config.num_steps, params)
+    state = ts.state_shape(model, tx, params)
+    mesh = mesh_lib.make_mesh(1, -1, jax.devices()[:8])
+    shardings = ts.state_shardings(state, mesh, config.mesh.min_shard_elements)
+    n_params = sum(x.size for x in jax.tree.leaves(params))
+    if config.model.size == "7b":
+        assert 7.0e9 < n_params < 7.8e9
+        embed = shardings.params["llm"]["embed_tokens"]["embedding"]
+        assert embed.spec == jax.sharding.PartitionSpec("fsdp")  # 32064 rows split 8 ways
+    assert config.data.global_batch_size % (mesh.shape["data"] * mesh.shape["fsdp"]) == 0 or variant == "tiny"
+    assert config.data.robot_fraction * config.data.global_batch_size == int(config.data.robot_fraction * config.data.global_batch_size)
+    if variant == "tiny":
+        assert config.data.root == "data/synthetic" and config.data.mixture.startswith("synthetic")
+        assert config.tokenizer == "data/synthetic/tokenizer" and not config.init_checkpoint
+
+
+def test_finetune_oxe_is_the_paper_recipe():
+    config = load("finetune_oxe")
+    assert config.init_checkpoint == "data/checkpoints/openvla-7b"
+    assert config.data.mixture == "oxe_magic_soup_plus_minus_ecot"
+    assert dict(config.data.pinned_shares) == {"bridge_ecot": 0.13}
+    assert config.data.robot_fraction == 0.75
+    o = config.optimizer
+    assert (o.learning_rate, o.schedule, o.warmup_steps, o.weight_decay, o.clip_norm) == (2e-5, "constant", 0, 0.0, 1.0)
+    assert config.num_steps == 20_000
+    tiny = load("finetune_oxe", "tiny")
+    assert tiny.data.mixture == "synthetic_oxe_ecot" and dict(tiny.data.pinned_shares) == {"bridge_ecot": 0.13}
+    assert tiny.data.vlm_json.startswith("data/synthetic/")
+
+
+def test_bridge_configs_follow_the_paper():
+    ecot, openvla, naive = load("bridge_ecot"), load("openvla_bridge"), load("naive_cot")
+    assert (ecot.data.global_batch_size, ecot.num_steps, ecot.data.mixture) == (256, 80_000, "bridge_ecot")
+    assert ecot.data.robot_fraction == 1.0 and not ecot.data.image_augmentation
+    assert openvla.data.chain_layout == "none" and openvla.data.mixture == "bridge"
+    assert naive.data.chain_layout == "naive"
+
+
+def test_real_run_with_missing_files_names_them_and_the_tiny_variant(tmp_path):
+    config = load("finetune_oxe")
+    config.data.root = str(tmp_path / "tfds")
+    config.init_checkpoint = str(tmp_path / "openvla-7b")
+    with pytest.raises(FileNotFoundError) as error:
+        config_defaults.check_required_files(config, "configs/finetune_oxe.py")
+    message = str(error.value)
+    assert str(tmp_path / "openvla-7b") in message and "python -m ecot_jax.hf import" in message
+    assert str(tmp_path / "tfds") in message and "Open X-Embodiment" in message
+    assert "llava_v1_5_mix665k.json" in message
+    assert "--config=configs/finetune_oxe.py:tiny" in message
+
+
+def test_unknown_variant_is_refused():
+    with pytest.raises(ValueError, match="unknown config variant 'huge'"):
+        load("bridge_ecot", "huge")
+
+
+def test_schedules_and_frozen_mask():
+    cosine = optimizer.make_schedule(1.0, "cosine", warmup_steps=2, num_steps=12)
+    assert float(cosine(1)) == pytest.approx(0.5) and float(cosine(2)) == pytest.approx(1.0)
+    assert float(cosine(12)) == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(ValueError, match="optimizer.schedule 'step'"):
+        optimizer.make_schedule(1.0, "step", 0, 10)
+    params = {"dino": {"w": 1}, "llm": {"w": 2}}
+    assert optimizer.trainable_mask(params, ("dino",)) == {"dino": {"w": False}, "llm": {"w": True}}
+    with pytest.raises(ValueError, match="towers"):
+        optimizer.trainable_mask(params, ("towers",))

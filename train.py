@@ -1,0 +1,49 @@
+"""Train an ECoT / OpenVLA policy.
+
+    python train.py --config=configs/finetune_oxe.py:tiny --workdir=runs/tiny
+    python train.py --config=configs/bridge_ecot.py --config.data.root=/data/tfds --workdir=gs://...
+    python train.py --config=configs/finetune_oxe.py:tiny --config.num_steps=50 --workdir=runs/quick
+
+Rerunning with the same --workdir resumes from its latest checkpoint. Multi-host: pass
+--coordinator_address/--num_processes/--process_id (or JAX_COORDINATOR_ADDRESS etc.), or
+--distributed=auto on a TPU pod / SLURM.
+"""
+
+import os
+import sys
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # TensorFlow only reads RLDS here
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from ecot_jax.training import distributed
+
+config_flags.DEFINE_config_file("config", None, "configs/NAME.py[:VARIANT]", lock_config=True)
+flags.DEFINE_string("workdir", None, "Run directory: checkpoints, tokenizer, logs/ (resumed if present).")
+flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize() with cluster auto-detection.")
+flags.DEFINE_string("coordinator_address", "", "host:port of process 0 for a multi-host run.")
+flags.DEFINE_integer("num_processes", 0, "Number of processes of a multi-host run.")
+flags.DEFINE_integer("process_id", -1, "This process's index in a multi-host run.")
+flags.mark_flags_as_required(["config", "workdir"])
+FLAGS = flags.FLAGS
+
+
+def main(argv):
+    del argv
+    if not FLAGS["verbosity"].present:
+        logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint operation at INFO
+    distributed.maybe_initialize(FLAGS.coordinator_address, FLAGS.num_processes, FLAGS.process_id,
+                                 auto=FLAGS.distributed)
+    from ecot_jax.training.trainer import NonFiniteLossError, train  # after the distributed runtime
+
+    config_name = FLAGS["config"].config_filename.split(":")[0]  # the variant is named by the error itself
+    try:
+        train(FLAGS.config, FLAGS.workdir, config_name=config_name)
+    except (NonFiniteLossError, FileNotFoundError) as error:  # the message says what to do
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    app.run(main)
