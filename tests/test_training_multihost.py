@@ -48,14 +48,14 @@ def test_two_processes_give_the_losses_of_one():
                JAX_NUM_PROCESSES="2")
     workers = [subprocess.Popen([sys.executable, __file__, "--worker"], env=dict(env, JAX_PROCESS_ID=str(i)),
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    try:  # wait for both: process 0 may finish while process 1 still shuts the runtime down
+        results = [worker.communicate(timeout=400) for worker in workers]
+    finally:
+        for worker in workers:
+            if worker.poll() is None:
+                worker.kill()
     outputs = []
-    for worker in workers:
-        try:
-            out, err = worker.communicate(timeout=400)
-        finally:
-            for w in workers:
-                if w.poll() is None:
-                    w.kill()
+    for worker, (out, err) in zip(workers, results):
         assert worker.returncode == 0, err[-3000:]
         outputs.append(json.loads(out.strip().splitlines()[-1]))
     assert outputs[0]["process_count"] == 2 and outputs[0]["device_count"] == 8

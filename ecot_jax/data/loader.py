@@ -387,9 +387,12 @@ def batcher_from_config(config):
         raise FileNotFoundError(f"tokenizer dir {path!r} not found: set config.tokenizer (or "
                                 "config.init_checkpoint to a checkpoint with a tokenizer/ folder)")
     tokenizer = load_tokenizer(path)
+    # Layout "none" is OpenVLA's action-only format (`Out: ▁<actions>`), which is also what the
+    # policy prompts such a checkpoint with; every reasoning layout ends its chain with `ACTION:`.
     return TokenBatcher(tokenizer, int(config.data.max_tokens), config.data.prompt_style,
                         ActionTokenizer.for_tokenizer(tokenizer),
-                        supervise_prompt=bool(config.get("supervise_prompt", False)))
+                        supervise_prompt=bool(config.get("supervise_prompt", False)),
+                        action_tag=config.data.chain_layout != "none")
 
 
 def batch_mesh(devices=None) -> Mesh:

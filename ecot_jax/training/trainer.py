@@ -33,9 +33,6 @@ from jax.experimental import multihost_utils
 from ecot_jax.checkpoints import Checkpointer, load_checkpoint
 from ecot_jax.models.configs import VLAConfig, get_model_config
 from ecot_jax.models.vla import VLA
-from ecot_jax.text.actions import ActionTokenizer
-from ecot_jax.text.batches import TokenBatcher
-from ecot_jax.text.tokenizer import load_tokenizer
 from ecot_jax.training import config_defaults, flops, mesh as mesh_lib, optimizer as optimizer_lib
 from ecot_jax.training import train_step as step_lib
 from ecot_jax.training.metric_logging import MetricLogger
@@ -89,14 +86,6 @@ def model_config(config: ml_collections.ConfigDict) -> VLAConfig:
         base = get_model_config(config.model.size)
     return base.replace(dtype=config.model.dtype, param_dtype=config.model.param_dtype,
                         remat_policy=config.model.remat_policy)
-
-
-def tokenizer_dir(config: ml_collections.ConfigDict) -> str:
-    if config.tokenizer:
-        return config.tokenizer
-    if config.init_checkpoint:
-        return os.path.join(config.init_checkpoint, "tokenizer")
-    raise ValueError("config.tokenizer is empty and there is no config.init_checkpoint to take the tokenizer from")
 
 
 def _with_shardings(shapes: Any, shardings: Any) -> Any:
@@ -157,10 +146,10 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
     mesh = mesh_lib.mesh_from_config(config.mesh)
     vla_config = model_config(config)
     model = VLA(vla_config)
-    tokenizer = load_tokenizer(tokenizer_dir(config))
-    action_tokenizer = ActionTokenizer.for_tokenizer(tokenizer)
-    batcher = TokenBatcher(tokenizer, int(config.data.max_tokens), config.data.prompt_style, action_tokenizer,
-                           supervise_prompt=bool(config.supervise_prompt))
+    from ecot_jax.data.loader import batcher_from_config, make_loader  # TensorFlow: only once needed
+
+    batcher = batcher_from_config(config)
+    tokenizer, action_tokenizer = batcher.tokenizer, batcher.action_tokenizer
 
     params_shape = step_lib.params_shape(model)
     tx, schedule = optimizer_lib.make_optimizer(config.optimizer, int(config.num_steps), params_shape)
@@ -191,8 +180,6 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
     start_step = resume_step or 0
     if jax.process_index() == 0 and not checkpointer.tokenizer_dir.exists():
         checkpointer.save_tokenizer(tokenizer)
-
-    from ecot_jax.data.loader import make_loader
 
     restart_every = int(config.data_restart_every) or int(config.checkpoint.every)
 
