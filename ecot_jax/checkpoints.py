@@ -35,6 +35,8 @@ import ml_dtypes
 import numpy as np
 import orbax.checkpoint as ocp
 
+from ecot_jax.fileio import atomic_path
+
 TOKENIZER_DIRNAME = "tokenizer"
 EXTRAS_FILENAME = "extras.npz"
 # npz cannot describe ml_dtypes (bfloat16 etc.): such arrays are stored as same-width unsigned ints,
@@ -216,14 +218,8 @@ class Checkpointer:
                 array = array.view(f"u{array.dtype.itemsize}")
             arrays[name] = array
         arrays[_EXTRAS_DTYPES_KEY] = np.frombuffer(json.dumps(dtypes).encode(), np.uint8)
-        fd, tmp = tempfile.mkstemp(prefix=".extras-tmp-", suffix=".npz", dir=self.directory)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-            os.replace(tmp, self.extras_path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+        with atomic_path(self.extras_path) as tmp, open(tmp, "wb") as f:  # a file object: no ".npz" appended
+            np.savez(f, **arrays)
         return self.extras_path
 
     def load_extras(self) -> dict[str, np.ndarray]:

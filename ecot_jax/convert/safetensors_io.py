@@ -23,6 +23,8 @@ from typing import Iterable, Iterator
 import ml_dtypes
 import numpy as np
 
+from ecot_jax.fileio import atomic_path
+
 INDEX_FILENAME = "model.safetensors.index.json"
 SINGLE_FILENAME = "model.safetensors"
 
@@ -161,8 +163,7 @@ def write_sharded(out_dir: str | os.PathLike, entries: Iterable[tuple[str, tuple
             weight_map[key] = name
         raw = json.dumps(header, separators=(",", ":")).encode()
         raw += b" " * (-len(raw) % 8)  # the data section starts 8-byte aligned
-        tmp = out_dir / f".{name}.tmp"
-        with open(tmp, "wb") as f:
+        with atomic_path(out_dir / name) as tmp, open(tmp, "wb") as f:
             f.write(struct.pack("<Q", len(raw)) + raw)
             for key, shape, dtype in group:
                 tensor = np.ascontiguousarray(fetch(key))
@@ -171,7 +172,6 @@ def write_sharded(out_dir: str | os.PathLike, entries: Iterable[tuple[str, tuple
                 f.write(tensor.reshape(-1).view(np.uint8).data)
                 if progress is not None:
                     progress(tensor.nbytes)
-        os.replace(tmp, out_dir / name)
         total += offset
     index = {"metadata": {"total_size": total}, "weight_map": weight_map}
     with open(out_dir / INDEX_FILENAME, "w") as f:

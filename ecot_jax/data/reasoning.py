@@ -36,12 +36,13 @@ import logging
 import os
 import pathlib
 import sqlite3
-import tempfile
 import threading
 import zlib
 from typing import Any, Iterator
 
 import msgpack
+
+from ecot_jax.fileio import atomic_path
 
 CACHE_FORMAT_VERSION = "2"
 _HEAD_HASH_BYTES = 1 << 20
@@ -171,11 +172,7 @@ def _as_text(file_path: Any) -> str:
 
 def build_cache(json_path: str, cache_path: str) -> None:
     """Streams `json_path` into an sqlite cache at `cache_path` (written atomically)."""
-    directory = os.path.dirname(os.path.abspath(cache_path))
-    os.makedirs(directory, exist_ok=True)
-    handle, tmp_path = tempfile.mkstemp(prefix=".reasoning-", suffix=".sqlite.tmp", dir=directory)
-    os.close(handle)
-    try:
+    with atomic_path(cache_path) as tmp_path:
         connection = sqlite3.connect(tmp_path)
         connection.execute("PRAGMA journal_mode=OFF")
         connection.execute("PRAGMA synchronous=OFF")
@@ -220,11 +217,6 @@ def build_cache(json_path: str, cache_path: str) -> None:
         connection.executemany("INSERT INTO meta VALUES (?, ?)", list(meta.items()))
         connection.commit()
         connection.close()
-        os.replace(tmp_path, cache_path)
-    except BaseException:
-        if os.path.exists(tmp_path):
-            os.remove(tmp_path)
-        raise
 
 
 def default_cache_dir(json_path: str) -> str:

@@ -22,11 +22,12 @@ import hashlib
 import json
 import logging
 import os
-import tempfile
 from typing import Iterable
 
 import numpy as np
 from tqdm import tqdm
+
+from ecot_jax.fileio import atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -86,17 +87,8 @@ def compute_dataset_statistics(trajectories, *, description: str = "statistics")
 
 
 def write_statistics_atomically(path: str, statistics: dict) -> None:
-    directory = os.path.dirname(path)
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".dataset_statistics_", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(statistics, f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        json.dump(statistics, f)
 
 
 def _read(path: str) -> dict:
