@@ -4,10 +4,13 @@ speed-ups of the freeze and async reasoning-reuse modes over every-step, all fro
     python bench/decode.py [--size small] [--new_tokens 64] [--prompt_tokens 32] [--reuse_steps 10]
 
 1. Same random weights in both (ours -> Hugging Face layout through `ecot_jax.convert.keymap`),
-   greedy, KV cache, float32. The LM head column of EOS is zeroed in both so neither stops early
-   (logit 0 is never the argmax of a 32k vocabulary); the greedy tokens are compared too.
+   greedy, KV cache, float32, torch threads = XLA's CPU threads. The LM head column of EOS is
+   zeroed in both so neither stops early (logit 0 is never the argmax of a 32k vocabulary); the
+   greedy tokens are compared too. Text prompts are text-only batches on both sides (our sampler
+   then runs no towers and keeps no patch slots).
    - decode tokens/s: the per-token loop alone: ours (N - 1) / the sampler's own decode time,
-     transformers (N - 1) / (t(N tokens) - t(1 token));
+     transformers (N - 1) / (t(N tokens) - t(1 token)), the difference paired within a repeat;
+   - every figure is the median of `--repeats` interleaved runs, after a warm-up of both;
    - ECoT steps/s: one answer of N tokens after an image prompt (ours: towers + LLM with the
      P patch tokens; transformers: the LLM on a text prompt of the same length T + P).
 2. Reuse modes: a model (tiny towers, 384-wide 4-layer LLM) memorised on two ECoT chains
@@ -26,6 +29,12 @@ import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+
+def xla_cpu_threads() -> int:
+    """Threads XLA's CPU client computes with: one per core this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -62,6 +71,13 @@ def hf_llama_from_params(cfg, params):
 def bench_sampler(size: str, prompt_tokens: int, new_tokens: int, repeats: int) -> dict:
     import torch
 
+    # Same intra-op threads on both sides. torch's default (one per physical core) usually equals
+    # XLA's already; only then is it left alone: pinning it explicitly (torch.set_num_threads or
+    # OMP_NUM_THREADS, even to the same 2) made transformers ~25x slower in runs interleaved with
+    # XLA's on the shared 2-core machine, a contention between the two runtimes' worker threads.
+    if torch.get_num_threads() != xla_cpu_threads():
+        torch.set_num_threads(xla_cpu_threads())
+
     from ecot_jax.inference.random_checkpoint import random_params
     from ecot_jax.inference.sampler import Sampler
     from ecot_jax.models.configs import get_model_config
@@ -93,7 +109,7 @@ def bench_sampler(size: str, prompt_tokens: int, new_tokens: int, repeats: int) 
         ours(n, False), ours(n, True), theirs(text_ids, n), theirs(long_ids, n)
     ours_tokens = ours(new_tokens, False).row(0)
     theirs_tokens = theirs(text_ids, new_tokens)[0, len(prompt):].tolist()
-    # Interleaved repeats (best of each): drift in a shared machine's load hits both sides alike.
+    # Interleaved repeats, medians: drift in a shared machine's load hits both sides alike.
     cases = {
         "ours_1": lambda: ours(1, False), "ours_n": lambda: ours(new_tokens, False),
         "ours_step": lambda: ours(new_tokens, True),
@@ -109,13 +125,16 @@ def bench_sampler(size: str, prompt_tokens: int, new_tokens: int, repeats: int) 
             times[name].append(time.perf_counter() - start)
             if name == "ours_n":
                 decode_times.append(result.decode_s)  # our sampler times its decode loop itself
-    best = {name: min(values) for name, values in times.items()}
+    best = {name: float(np.median(values)) for name, values in times.items()}
     t_ours = {1: best["ours_1"], new_tokens: best["ours_n"]}
     t_theirs = {1: best["theirs_1"], new_tokens: best["theirs_n"]}
     step_ours, step_theirs = best["ours_step"], best["theirs_step"]
-    decode_s_ours = min(decode_times)
+    decode_s_ours = float(np.median(decode_times))
     decode_ours = (new_tokens - 1) / decode_s_ours
-    decode_theirs = (new_tokens - 1) / max(t_theirs[new_tokens] - t_theirs[1], 1e-9)
+    # Paired per repeat (same load), then the median; nan where the prompt-only run was not faster
+    # (tiny models: the difference drowns in noise).
+    theirs_decode_s = float(np.median(np.subtract(times["theirs_n"], times["theirs_1"])))
+    decode_theirs = (new_tokens - 1) / theirs_decode_s if theirs_decode_s > 0 else float("nan")
     return {
         "size": size, "prompt_tokens": prompt_tokens, "new_tokens": new_tokens, "patches": cfg.num_patches,
         "greedy_tokens_identical": ours_tokens == theirs_tokens,
@@ -125,7 +144,7 @@ def bench_sampler(size: str, prompt_tokens: int, new_tokens: int, repeats: int) 
                                     "ratio": t_theirs[new_tokens] / t_ours[new_tokens]},
         "ecot_steps_per_s": {"ours": 1 / step_ours, "transformers_llm_only": 1 / step_theirs,
                              "ratio": step_theirs / step_ours},
-        "torch_threads": torch.get_num_threads(),
+        "torch_threads": torch.get_num_threads(), "xla_threads": xla_cpu_threads(), "repeats": repeats,
     }
 
 
@@ -176,7 +195,7 @@ def main(argv=None) -> int:
     parser.add_argument("--size", default="small", choices=("tiny", "small"))
     parser.add_argument("--prompt_tokens", type=int, default=32)
     parser.add_argument("--new_tokens", type=int, default=64)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--reuse_steps", type=int, default=10)
     parser.add_argument("--freeze_every", type=int, default=5)
     args = parser.parse_args(argv)
@@ -185,7 +204,8 @@ def main(argv=None) -> int:
     reuse = bench_reuse(args.reuse_steps, args.freeze_every)
     d, e, s = sampler["decode_tokens_per_s"], sampler["end_to_end_tokens_per_s"], sampler["ecot_steps_per_s"]
     print(f"model {args.size}, prompt {args.prompt_tokens} tokens (+{sampler['patches']} patches), "
-          f"{args.new_tokens} new tokens, greedy, float32, CPU ({jax.devices()[0].platform})")
+          f"{args.new_tokens} new tokens, greedy, float32, CPU ({jax.devices()[0].platform}, "
+          f"{sampler['xla_threads']} XLA / {sampler['torch_threads']} torch threads, median of {args.repeats})")
     print(f"  greedy tokens identical to transformers: {sampler['greedy_tokens_identical']}")
     print(f"  decode tokens/s      ours {d['ours']:9.1f}   transformers {d['transformers']:9.1f}   ratio {d['ratio']:.2f}x")
     print(f"  end-to-end tokens/s  ours {e['ours']:9.1f}   transformers {e['transformers']:9.1f}   ratio {e['ratio']:.2f}x")

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ecot_jax.inference.samplers import Greedy, SamplingRule
+from ecot_jax.models.llama import unstack_layers
 
 
 def bucket_length(length: int, minimum: int = 16, step: int = 64) -> int:
@@ -104,10 +105,14 @@ class Sampler:
 
     `model` is a `ecot_jax.models.vla.VLA` (anything with its `prefill`/`decode_step` methods and a
     `config` with `eos_token_id`, `pad_token_id`, `num_patches`).
+
+    `split_layers`: the decode loop reads per-layer copies of the stacked layer weights, made once
+    per call (a temporary second copy of them), because XLA on CPU copies a layer's slice out of
+    `[L, ...]` before every matmul of every token. Default: on when the params live on CPU.
     """
 
     def __init__(self, model, params, *, max_new_tokens: int = 1024, rule: SamplingRule = Greedy(),
-                 min_bucket: int = 16, bucket_step: int = 64):
+                 min_bucket: int = 16, bucket_step: int = 64, split_layers: bool | None = None):
         if max_new_tokens < 1:
             raise ValueError(f"Sampler: max_new_tokens must be >= 1, got {max_new_tokens}")
         self.model = model
@@ -115,10 +120,15 @@ class Sampler:
         self.max_new_tokens = max_new_tokens
         self.rule = rule
         self.min_bucket, self.bucket_step = min_bucket, bucket_step
+        if split_layers is None:
+            platforms = {device.platform for leaf in jax.tree.leaves(params) if isinstance(leaf, jax.Array)
+                         for device in leaf.devices()} or {jax.default_backend()}
+            split_layers = platforms == {"cpu"}
+        self.split_layers = bool(split_layers)
         self.eos_id = int(model.config.eos_token_id)
         self.pad_id = int(model.config.pad_token_id)
         self.num_patches = int(model.config.num_patches)
-        self.num_compiles = 0  # traces of the prefill (one per bucket, batch size and budget)
+        self.num_compiles = 0  # traces of the prefill (one per bucket, batch size, budget and text-only or not)
         self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_size",))
         self._decode = jax.jit(self._decode_impl, static_argnames=("rule", "max_new_tokens"))
 
@@ -130,6 +140,10 @@ class Sampler:
 
     def _decode_impl(self, params, logits, cache, rng, *, rule, max_new_tokens):
         batch = logits.shape[0]
+        # Split the stacked layer weights and the cache per layer once, before the loop: slicing a
+        # layer out of [L, ...] inside the loop makes XLA copy it every token (see models/llama.py).
+        layer_params = unstack_layers(params["llm"]) if self.split_layers else None
+        cache = cache.unstacked() if self.split_layers else cache
         state = SamplingState(
             step=jnp.zeros((), jnp.int32),
             tokens=jnp.full((batch, max_new_tokens), self.pad_id, jnp.int32),
@@ -142,7 +156,7 @@ class Sampler:
         )
 
         def decode(token, cache):
-            new_logits, new_cache = self.model.apply({"params": params}, token, cache,
+            new_logits, new_cache = self.model.apply({"params": params}, token, cache, layer_params,
                                                      method=type(self.model).decode_step)
             return new_logits.astype(jnp.float32), new_cache
 
@@ -195,11 +209,17 @@ class Sampler:
         has_image = np.ones(len(prompts), bool) if has_image is None else np.asarray(has_image, bool)
         length = self.prompt_bucket(max(len(p) for p in prompts))
         tokens, mask = pad_prompts(prompts, length, self.pad_id)
-        cache_size = length + self.num_patches + budget
+        # A batch without any image skips the towers and the patch slots (VLA.prefill, images=None):
+        # the same tokens, without P masked slots in every decode step's attention.
+        text_only = not has_image.any()
+        cache_size = length + (0 if text_only else self.num_patches) + budget
         rng = jax.random.key(0) if rng is None else rng
 
         start = time.perf_counter()
-        logits, cache = self._prefill(self.params, tokens, mask, images, has_image, cache_size=cache_size)
+        if text_only:
+            logits, cache = self._prefill(self.params, tokens, mask, None, None, cache_size=cache_size)
+        else:
+            logits, cache = self._prefill(self.params, tokens, mask, images, has_image, cache_size=cache_size)
         jax.block_until_ready(logits)
         prefilled = time.perf_counter()
         out = self._decode(self.params, logits, cache, rng, rule=rule, max_new_tokens=budget)

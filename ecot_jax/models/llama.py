@@ -2,7 +2,14 @@
 
 Owns: RMSNorm (fp32, eps 1e-5), rotary embeddings in Hugging Face's rotate-half layout, grouped-
 query attention (`num_kv_heads`; fp32 logits and softmax), SwiGLU MLP, untied `lm_head`, and
-the KV-cache write/read inside the scanned layers.
+the KV-cache write/read inside the scanned layers, and the layer-by-layer decode path.
+
+Decode is memory-bound: every token reads every weight once. Slicing layer `l` out of the stacked
+`[L, ...]` params (what `nn.scan` does each iteration) makes XLA copy that slice before each
+matmul, tripling the weight traffic. So the token loop (`Sampler`) slices the params and the cache
+into per-layer arrays once, outside the loop (`unstack_layers`, `KVCache.unstacked`), and hands
+them to `hidden_states(..., layer_params=...)`, which applies the same `LlamaLayer` one layer at a
+time; the param tree stays stacked.
 
 Inputs are embeddings, so the VLA can splice patch tokens in; `valid` marks real tokens (pads are
 masked out as keys) and `positions` are the rotary position ids.
@@ -29,6 +36,18 @@ from ecot_jax.models.stacking import resolve_dtype, stacked_layers
 def init_cache(cfg: LlamaConfig, batch: int, size: int, dtype) -> KVCache:
     """An empty cache of `size` slots for `cfg`, stored in `dtype` (the compute dtype)."""
     return KVCache.empty(cfg.depth, batch, size, cfg.num_kv_heads, cfg.head_dim, resolve_dtype(dtype))
+
+
+def unstack_layers(llm_params) -> tuple:
+    """`params["llm"]` -> one param dict per layer (static slices of the stacked `layers` subtree).
+
+    >>> per_layer = unstack_layers(params["llm"])
+    >>> len(per_layer), per_layer[0]["self_attn"]["q_proj"]["kernel"].shape
+    (4, (512, 512))
+    """
+    stacked = llm_params["layers"]
+    depth = jax.tree.leaves(stacked)[0].shape[0]
+    return tuple(jax.tree.map(lambda leaf, i=i: leaf[i], stacked) for i in range(depth))
 
 
 def rope_tables(positions, head_dim: int, theta: float):
@@ -171,9 +190,17 @@ class Llama(nn.Module):
         """`tokens: int32[B, S]` -> `[B, S, D]` in the compute dtype."""
         return self.embed_tokens(tokens)
 
-    def hidden_states(self, embeds, positions, valid, cache: KVCache | None = None):
-        """The final-norm hidden states `[B, S, D]` and the updated cache (None without one)."""
+    def hidden_states(self, embeds, positions, valid, cache: KVCache | None = None, layer_params=None):
+        """The final-norm hidden states `[B, S, D]` and the updated cache (None without one).
+
+        `layer_params` (from `unstack_layers`, with a `cache.unstacked()` cache) runs the layers one
+        by one from those per-layer arrays instead of scanning the stacked params; same numbers."""
         batch, length = valid.shape
+        layerwise = layer_params is not None
+        if layerwise and (cache is None or not cache.is_unstacked):
+            raise ValueError("Llama: layer_params needs a cache split per layer (cache.unstacked())")
+        if cache is not None and cache.is_unstacked and not layerwise:
+            raise ValueError("Llama: a per-layer cache (cache.unstacked()) needs layer_params=unstack_layers(...)")
         cos, sin = rope_tables(positions, self.config.head_dim, self.config.rope_theta)
         if cache is None:
             key_valid, query_slots, layer_cache, cache_index = valid, jnp.arange(length), None, None
@@ -186,9 +213,13 @@ class Llama(nn.Module):
         key_slots = jnp.arange(key_valid.shape[1])
         mask = key_valid[:, None, :] & (key_slots[None, None, :] <= query_slots[None, :, None])
 
-        # The cache rides in the scan carry, so each layer writes only its new slots in place.
-        carry = (embeds.astype(self._dtype), layer_cache, jnp.zeros((), jnp.int32))
-        (x, new_kv, _), _ = self.layers(carry, cos, sin, mask, cache_index)
+        x = embeds.astype(self._dtype)
+        if layerwise:
+            x, new_kv = self._layer_by_layer(x, layer_params, layer_cache, cos, sin, mask, cache_index)
+        else:
+            # The cache rides in the scan carry, so each layer writes only its new slots in place.
+            carry = (x, layer_cache, jnp.zeros((), jnp.int32))
+            (x, new_kv, _), _ = self.layers(carry, cos, sin, mask, cache_index)
         x = self.norm(x)
         if cache is None:
             return x, None
@@ -201,12 +232,28 @@ class Llama(nn.Module):
         )
         return x, new_cache
 
+    def _layer_by_layer(self, x, layer_params, layer_cache, cos, sin, mask, cache_index):
+        """The scanned stack unrolled over per-layer params and per-layer `[1, B, C, KV, hd]` caches."""
+        cfg = self.config
+        if len(layer_params) != cfg.depth or len(layer_cache[0]) != cfg.depth:
+            raise ValueError(f"Llama: {len(layer_params)} layer params / {len(layer_cache[0])} cache layers "
+                             f"for a {cfg.depth}-layer model")
+        layer = LlamaLayer(cfg, self._dtype, resolve_dtype(self.param_dtype), parent=None)
+        new_k, new_v = [], []
+        for params, k, v in zip(layer_params, *layer_cache):
+            # Each layer's cache is its own [1, ...] buffer, so it is always "layer 0" of it.
+            (x, (k, v), _), _ = layer.apply({"params": params}, (x, (k, v), jnp.zeros((), jnp.int32)),
+                                            cos, sin, mask, cache_index)
+            new_k.append(k)
+            new_v.append(v)
+        return x, (tuple(new_k), tuple(new_v))
+
     def lm_logits(self, hidden):
         """`[..., D]` hidden states -> f32 logits `[..., V]`."""
         return self.lm_head(hidden).astype(jnp.float32)
 
-    def __call__(self, embeds, positions, valid, cache: KVCache | None = None):
+    def __call__(self, embeds, positions, valid, cache: KVCache | None = None, layer_params=None):
         if self.is_initializing():
             self.embed(jnp.zeros((1, 1), jnp.int32))  # create the embedding table too
-        hidden, cache = self.hidden_states(embeds, positions, valid, cache)
+        hidden, cache = self.hidden_states(embeds, positions, valid, cache, layer_params)
         return self.lm_logits(hidden), cache

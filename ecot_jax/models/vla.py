@@ -100,22 +100,48 @@ class VLA(nn.Module):
 
     def prefill(self, tokens, images, has_image=None, token_mask=None, *, cache_size: int):
         """Runs the prompt into a fresh `cache_size`-slot cache -> (logits f32[B, V] of each row's
-        last real token, cache). Meant for left-padded prompts; right pads are masked too."""
+        last real token, cache). Meant for left-padded prompts; right pads are masked too.
+
+        `images=None` is a text-only batch: the towers never run and the cache gets no patch slots
+        (`cache.index == T`), which gives the same logits as all-False `has_image` with images."""
+        if images is None:
+            return self._text_only_prefill(tokens, has_image, token_mask, cache_size)
         batch, length = tokens.shape[0], tokens.shape[1] + self.config.num_patches
         if cache_size < length:
             raise ValueError(f"VLA.prefill: cache_size {cache_size} < prompt length {length} (T + {self.config.num_patches} patches)")
         embeds, valid, positions, _, _ = self._sequence(tokens, images, has_image, token_mask)
         cache = init_cache(self.config.llm, batch, cache_size, self.config.dtype)
         hidden, cache = self.llm.hidden_states(embeds, positions, valid, cache)
-        last_slot = length - 1 - jnp.argmax(valid[:, ::-1], axis=1)
-        last_hidden = jnp.take_along_axis(hidden, last_slot[:, None, None], axis=1)[:, 0]
-        return self.llm.lm_logits(last_hidden), cache
+        return self._last_logits(hidden, valid), cache
 
-    def decode_step(self, next_token, cache: KVCache):
+    def _text_only_prefill(self, tokens, has_image, token_mask, cache_size):
+        # Masked patch slots add exact zeros to attention and never shift positions, so leaving
+        # them out is the same computation, minus the towers and P slots of attention per token.
+        batch, length = tokens.shape
+        if has_image is not None:
+            raise ValueError("VLA.prefill: images=None means a text-only batch; pass has_image=None with it")
+        if cache_size < length:
+            raise ValueError(f"VLA.prefill: cache_size {cache_size} < text-only prompt length {length}")
+        token_mask = jnp.ones((batch, length), bool) if token_mask is None else token_mask.astype(bool)
+        if token_mask.shape != (batch, length):
+            raise ValueError(f"VLA: batch shapes disagree: tokens {tokens.shape}, token_mask {token_mask.shape}")
+        positions = jnp.maximum(jnp.cumsum(token_mask, axis=1, dtype=jnp.int32) - 1, 0)
+        cache = init_cache(self.config.llm, batch, cache_size, self.config.dtype)
+        hidden, cache = self.llm.hidden_states(self.llm.embed(tokens), positions, token_mask, cache)
+        return self._last_logits(hidden, token_mask), cache
+
+    def _last_logits(self, hidden, valid):
+        """Logits f32[B, V] at each row's last valid slot."""
+        last_slot = valid.shape[1] - 1 - jnp.argmax(valid[:, ::-1], axis=1)
+        return self.llm.lm_logits(jnp.take_along_axis(hidden, last_slot[:, None, None], axis=1)[:, 0])
+
+    def decode_step(self, next_token, cache: KVCache, layer_params=None):
         """Appends `next_token: int32[B]` (one per row, at slot `cache.index`) -> (logits f32[B, V], cache).
 
-        The caller keeps `cache.index < cache.size`: past the end, XLA clamps the write to the last slot."""
+        The caller keeps `cache.index < cache.size`: past the end, XLA clamps the write to the last slot.
+        A token loop passes `layer_params=unstack_layers(params["llm"])` and `cache.unstacked()`,
+        split once before the loop, so no step copies weights out of the stacked layers (see llama.py)."""
         embeds = self.llm.embed(next_token[:, None])
         valid = jnp.ones(next_token.shape + (1,), bool)
-        hidden, cache = self.llm.hidden_states(embeds, cache.position[:, None], valid, cache)
+        hidden, cache = self.llm.hidden_states(embeds, cache.position[:, None], valid, cache, layer_params)
         return self.llm.lm_logits(hidden[:, 0]), cache
