@@ -161,6 +161,20 @@ def test_llm_intervention_with_a_pluggable_client(demo, make_policy):
     assert extract_chain("ok TASK: a PLAN: b") == "TASK: a PLAN: b"
 
 
+def test_policy_images_are_resized_exactly_as_the_training_pipeline_resizes_them():
+    import tensorflow as tf
+
+    from ecot_jax.data.transforms import decode_image
+    from ecot_jax.inference.generation import prepare_image
+
+    camera = np.random.default_rng(0).integers(0, 256, (256, 320, 3), dtype=np.uint8)  # a robot frame
+    trained_on = decode_image(tf.io.encode_png(camera), 224).numpy()  # what the loader feeds the model
+    np.testing.assert_array_equal(prepare_image(camera, 224), trained_on)
+    assert prepare_image(trained_on, 224) is not None and (prepare_image(trained_on, 224) == trained_on).all()
+    with pytest.raises(ValueError, match="uint8"):
+        prepare_image(camera.astype(np.float32), 224)
+
+
 def test_split_action_and_chain_helpers():
     tok = ActionTokenizer(base_vocab_size=1024)
     acts = list(range(900, 907))

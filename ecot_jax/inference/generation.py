@@ -20,7 +20,6 @@ import dataclasses
 from typing import Sequence
 
 import numpy as np
-from PIL import Image
 
 from ecot_jax.inference.sampler import Sampler
 from ecot_jax.text.actions import ActionTokenizer
@@ -31,13 +30,20 @@ ACTION_DIM = 7
 
 
 def prepare_image(image: np.ndarray, size: int) -> np.ndarray:
-    """Checks `image: uint8[H, W, 3]` and resizes it to `uint8[size, size, 3]` (PIL Lanczos) if needed."""
+    """Checks `image: uint8[H, W, 3]` and resizes it to `uint8[size, size, 3]` if needed.
+
+    The resize is the training pipeline's own (`ecot_jax.data.transforms.resize_image`: TF
+    lanczos3 + antialias), so a robot camera frame reaches the model exactly as the training
+    frames did (PIL's Lanczos differs on a quarter of the pixels of a noisy 256x320 frame).
+    """
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
         raise ValueError(f"image must be uint8[H, W, 3] (RGB), got {image.dtype}{list(image.shape)}; "
                          "convert floats with (x * 255).astype(np.uint8)")
     if image.shape[:2] != (size, size):
-        image = np.asarray(Image.fromarray(image).resize((size, size), Image.LANCZOS))
+        from ecot_jax.data.transforms import resize_image  # TensorFlow: only when a resize is needed
+
+        image = resize_image(image, size).numpy()
     return image
 
 
