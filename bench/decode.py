@@ -78,7 +78,7 @@ def bench_sampler(size: str, prompt_tokens: int, new_tokens: int, repeats: int) 
     if torch.get_num_threads() != xla_cpu_threads():
         torch.set_num_threads(xla_cpu_threads())
 
-    from ecot_jax.inference.random_checkpoint import random_params
+    from ecot_jax.testing.random_checkpoint import random_params
     from ecot_jax.inference.sampler import Sampler
     from ecot_jax.models.configs import get_model_config
     from ecot_jax.models.vla import VLA
@@ -150,7 +150,7 @@ def bench_sampler(size: str, prompt_tokens: int, new_tokens: int, repeats: int) 
 
 def bench_reuse(steps: int, freeze_every: int) -> dict:
     from ecot_jax.inference.policy import ECoTPolicy
-    from ecot_jax.inference.random_checkpoint import demo_checkpoint
+    from ecot_jax.testing.random_checkpoint import demo_checkpoint
     from ecot_jax.inference.reuse import Async, EveryStep, Freeze
     from ecot_jax.models.configs import LlamaConfig
 

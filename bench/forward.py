@@ -1,5 +1,5 @@
 """Forward and forward+backward throughput of our Flax VLA against the PyTorch reference (transformers'
-DINOv2-with-registers, SigLIP and Llama with OpenVLA's splice, tests/hf_fixtures.TorchOpenVLA), both
+DINOv2-with-registers, SigLIP and Llama with OpenVLA's splice, ecot_jax.testing.hf_fixtures.TorchOpenVLA), both
 holding the same random weights, at the `small` size on CPU. Prints samples/s and the ratio
 ours / reference from one run.
 
@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the PyTorch reference lives with the tests
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -30,7 +29,7 @@ import torch  # noqa: E402
 from ecot_jax.convert.keymap import params_from_hf_tensors  # noqa: E402
 from ecot_jax.models.configs import get_model_config  # noqa: E402
 from ecot_jax.models.vla import VLA  # noqa: E402
-from hf_fixtures import TorchOpenVLA, random_hf_tensors, stored_tensors  # noqa: E402
+from ecot_jax.testing.hf_fixtures import TorchOpenVLA, random_hf_tensors, stored_tensors  # noqa: E402
 
 
 def _timed(step, warmup: int, steps: int) -> float:

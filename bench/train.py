@@ -25,7 +25,7 @@ from ecot_jax.models import VLA, get_model_config  # noqa: E402
 from ecot_jax.text.actions import ActionTokenizer  # noqa: E402
 from ecot_jax.training import config_defaults, flops, mesh as mesh_lib, optimizer, sharding  # noqa: E402
 from ecot_jax.training import train_step as ts  # noqa: E402
-from ecot_jax.training.random_batches import random_batch  # noqa: E402
+from ecot_jax.testing.random_batches import random_batch  # noqa: E402
 
 
 def jax_examples_per_s(cfg, batch, steps: int, warmup: int) -> float:

@@ -13,7 +13,7 @@ import pytest
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ecot_jax.checkpoints import Checkpointer, load_checkpoint
-from hf_fixtures import tiny_tokenizer_dir
+from ecot_jax.testing.hf_fixtures import tiny_tokenizer_dir
 
 
 def _params(seed=0):

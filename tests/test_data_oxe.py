@@ -1,7 +1,7 @@
 """Per-dataset standardisations against numpy statements of the reference formulas
 (OpenVLA `rlds/oxe/transforms.py`, `rlds/utils/data_utils.py`).
 
-Eleven datasets go through real TFDS builds of their raw schema (tests/rlds_fixtures.py) and
+Eleven datasets go through real TFDS builds of their raw schema (ecot_jax/testing/rlds_fixtures.py) and
 the whole `make_trajectory_dataset` path (normalisation off); the other magic-soup datasets
 go through `restructure_episode` on in-memory raw trajectories.
 """
@@ -13,7 +13,7 @@ import pytest
 import tensorflow as tf
 from scipy.spatial.transform import Rotation
 
-import rlds_fixtures as rf
+from ecot_jax.testing import rlds_fixtures as rf
 from ecot_jax.data.oxe import conversions
 from ecot_jax.data.oxe.specs import CAMERA_VIEWS, OXE_DATASETS, get_dataset_spec
 from ecot_jax.data.rlds import make_trajectory_dataset, restructure_episode

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-import rlds_fixtures as rf
+from ecot_jax.testing import rlds_fixtures as rf
 from ecot_jax.data import normalization as norm
 from ecot_jax.data import statistics as statistics_lib
 from ecot_jax.data import transforms as T

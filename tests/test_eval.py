@@ -92,7 +92,7 @@ def world_and_checkpoint(tmp_path_factory):
     from ecot_jax.data.oxe.specs import get_dataset_spec
     from ecot_jax.data.rlds import dataset_statistics, open_builder
     from ecot_jax.data.synthetic import WorldSize, ensure_synthetic
-    from ecot_jax.inference.random_checkpoint import save_random_checkpoint, small_vla_config
+    from ecot_jax.testing.random_checkpoint import save_random_checkpoint, small_vla_config
 
     root = tmp_path_factory.mktemp("eval")
     world = str(ensure_synthetic(root / "world", size=WorldSize(4, 2, 2, 8), progress=False))

@@ -23,7 +23,7 @@ from ecot_jax.convert.keymap import param_shapes, tensor_specs
 from ecot_jax.hf import export_hf_checkpoint, import_hf_checkpoint, main
 from ecot_jax.models.configs import get_model_config
 from ecot_jax.models.vla import VLA
-from hf_fixtures import (openvla_config_json, random_hf_tensors, stored_tensors, tiny_hf_vla_config,
+from ecot_jax.testing.hf_fixtures import (openvla_config_json, random_hf_tensors, stored_tensors, tiny_hf_vla_config,
                          tiny_tokenizer_dir, write_hf_checkpoint)
 
 UNUSED = ("vision_backbone.featurizer.blocks.2.", "vision_backbone.featurizer.norm.",

@@ -1,6 +1,6 @@
 """Parity: our import + forward against real PyTorch implementations nobody here wrote.
 
-Tiny random weights are written in OpenVLA's exact Hugging Face layout (tests/hf_fixtures.py),
+Tiny random weights are written in OpenVLA's exact Hugging Face layout (ecot_jax/testing/hf_fixtures.py),
 imported with `ecot_jax.hf`, and compared with transformers' `LlamaForCausalLM`,
 `SiglipVisionModel` (hidden_act="gelu": timm's exact GELU) and `Dinov2WithRegistersModel` (its
 class-token position row zeroed: timm's reg4 model adds no position to the prefix tokens), with the
@@ -22,7 +22,7 @@ from ecot_jax.models.configs import VLAConfig
 from ecot_jax.models.llama import Llama
 from ecot_jax.models.vit import ViT
 from ecot_jax.models.vla import VLA
-from hf_fixtures import (random_hf_tensors, stored_tensors, tiny_hf_vla_config, torch_dino, torch_features,
+from ecot_jax.testing.hf_fixtures import (random_hf_tensors, stored_tensors, tiny_hf_vla_config, torch_dino, torch_features,
                          torch_llama, torch_pixels, torch_siglip, torch_vla_logits, write_hf_checkpoint)
 
 FP32_TOLERANCE = 1e-4

@@ -8,7 +8,7 @@ from ecot_jax.checkpoints import load_checkpoint
 from ecot_jax.inference.generation import ChainGenerator, chain_before_action, high_level_prefix, split_action
 from ecot_jax.inference.intervention import LLMCorrector, extract_chain, intervention_prompt
 from ecot_jax.inference.policy import ECoTPolicy
-from ecot_jax.inference.random_checkpoint import demo_checkpoint
+from ecot_jax.testing.random_checkpoint import demo_checkpoint
 from ecot_jax.inference.reuse import Async, EveryStep, Freeze
 from ecot_jax.text.actions import ActionTokenizer
 
@@ -195,7 +195,7 @@ def test_split_action_and_chain_helpers():
 def test_imported_hf_checkpoints_openvla_action_only_and_ecot(tmp_path, layout):
     from ecot_jax.hf import import_hf_checkpoint
     from ecot_jax.text.tokenizer import metaspace_id
-    from hf_fixtures import random_hf_tensors, tiny_hf_vla_config, write_hf_checkpoint
+    from ecot_jax.testing.hf_fixtures import random_hf_tensors, tiny_hf_vla_config, write_hf_checkpoint
 
     cfg = tiny_hf_vla_config(image_size=56)
     hf_dir = write_hf_checkpoint(tmp_path / "hf", cfg, random_hf_tensors(cfg, seed=1), dtype="float32", num_shards=1)

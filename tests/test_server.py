@@ -5,7 +5,7 @@ import pytest
 
 from ecot_jax.inference.client import PolicyClient, PolicyServerError
 from ecot_jax.inference.policy import ECoTPolicy
-from ecot_jax.inference.random_checkpoint import demo_checkpoint
+from ecot_jax.testing.random_checkpoint import demo_checkpoint
 from ecot_jax.inference.server import PolicyServer, decode_image, pack_body, unpack_body
 
 

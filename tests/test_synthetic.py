@@ -245,7 +245,7 @@ def test_reasoning_differs_between_neighbouring_raw_steps(world):
 
 
 def test_json_boxes_cover_the_object_in_the_decoded_image(world):
-    from ecot_jax.data.synthetic.world import COLOURS
+    from ecot_jax.sim.world import COLOURS
     episode = _episodes(world, "bridge_orig")[0]
     metadata = episode["episode_metadata"]
     record = _reasoning(world)[metadata["file_path"].decode()][str(metadata["episode_id"])]
@@ -261,10 +261,10 @@ def test_json_boxes_cover_the_object_in_the_decoded_image(world):
 
 
 def test_renderer_boxes_are_tight_around_visible_pixels():
-    from ecot_jax.data.synthetic.episodes import script_pick_and_place
+    from ecot_jax.sim.scripted import script_pick_and_place
     from ecot_jax.data.synthetic.generate import bridge_main_camera
-    from ecot_jax.data.synthetic.render import render_view, visible_boxes
-    from ecot_jax.data.synthetic.world import sample_scene
+    from ecot_jax.sim.render import render_view, visible_boxes
+    from ecot_jax.sim.world import sample_scene
 
     rng = np.random.default_rng(3)
     episode = script_pick_and_place(rng, sample_scene(rng))
@@ -287,7 +287,7 @@ def test_renderer_boxes_are_tight_around_visible_pixels():
 
 
 def test_camera_fit_recovers_the_projection_from_one_episode(world):
-    from ecot_jax.data.synthetic.world import fit_projection
+    from ecot_jax.sim.world import fit_projection
     records = _reasoning(world)
     for episode in _episodes(world, "bridge_orig"):
         metadata = episode["episode_metadata"]
@@ -412,7 +412,7 @@ def _flatten(tree, prefix=""):
 
 
 def test_different_seeds_give_different_scenes():
-    from ecot_jax.data.synthetic.world import sample_scene
+    from ecot_jax.sim.world import sample_scene
     first = sample_scene(np.random.default_rng(0))
     assert first == sample_scene(np.random.default_rng(0))
     assert first != sample_scene(np.random.default_rng(1))

@@ -11,7 +11,6 @@ from ecot_jax.text.chains import build_chain
 from ecot_jax.text.kinds import TokenKind as K
 from ecot_jax.text.tokenizer import metaspace_id
 from test_text_chains import FEATURES, RECORD
-from tokenizer_fixture import tiny_tokenizer, tiny_tokenizer_dir  # noqa: F401
 
 SYSTEM = ("A chat between a curious user and an artificial intelligence assistant. The assistant gives helpful, "
           "detailed, and polite answers to the user's questions.")

@@ -6,7 +6,7 @@ import pytest
 from transformers import AutoTokenizer
 
 from ecot_jax.text.tokenizer import load_tokenizer, metaspace_id, reserved_action_token, train_tiny_tokenizer
-from tokenizer_fixture import build_tiny_tokenizer, tiny_corpus, tiny_tokenizer, tiny_tokenizer_dir  # noqa: F401
+from ecot_jax.testing.tiny_tokenizer import build_tiny_tokenizer, tiny_corpus
 
 
 def test_llama_id_layout(tiny_tokenizer):

@@ -15,7 +15,7 @@ from ecot_jax.text.kinds import TokenKind
 from ecot_jax.training import config_defaults, mesh as mesh_lib, optimizer, sharding
 from ecot_jax.training import train_step as ts
 from ecot_jax.training.metrics import MetricAccumulator
-from ecot_jax.training.random_batches import random_batch
+from ecot_jax.testing.random_batches import random_batch
 
 VOCAB = 1024
 DATASETS = ("a", "b", "c")

@@ -25,7 +25,7 @@ import uuid
 from pathlib import Path
 
 from ecot_jax.data.synthetic.layout import GENERATOR_VERSION, MANIFEST, SIZES, WorldSize, resolve_size
-from ecot_jax.data.synthetic.primitives import movement_primitives
+from ecot_jax.labeling.primitives import movement_primitives
 
 __all__ = ["ensure_synthetic", "generate_world", "movement_primitives", "read_manifest",
            "resolve_size", "SIZES", "WorldSize", "MANIFEST"]

@@ -23,14 +23,14 @@ import tensorflow_datasets as tfds
 from tqdm.auto import tqdm
 
 from ecot_jax.data.synthetic import schemas
-from ecot_jax.data.synthetic.episodes import Episode, script_pick_and_place
+from ecot_jax.sim.scripted import Episode, script_pick_and_place
 from ecot_jax.data.synthetic.layout import (DATASET_VERSIONS, EPISODES_PER_FILE, GENERATOR_VERSION,
                                             MANIFEST, WorldSize, resolve_size)
 from ecot_jax.data.synthetic.reasoning import chain_corpus, episode_record
-from ecot_jax.data.synthetic.render import render_view, visible_boxes
+from ecot_jax.sim.render import render_view, visible_boxes
 from ecot_jax.data.synthetic.rlds_writer import write_tfds
 from ecot_jax.data.synthetic.vlm import row_texts, vlm_rows
-from ecot_jax.data.synthetic.world import Camera, jittered_camera, look_at_camera, sample_scene
+from ecot_jax.sim.world import Camera, jittered_camera, look_at_camera, sample_scene
 
 
 def _tokenizer_corpus(records: dict, instructions: list[str], vlm_texts: list[str]) -> list[str]:

@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ecot_jax.data.synthetic.episodes import Episode
-from ecot_jax.data.synthetic.primitives import movement_primitives
+from ecot_jax.sim.scripted import Episode
+from ecot_jax.labeling.primitives import movement_primitives
 
 # The high-level steps in order; each phase of the script maps onto one of them.
 _STAGE_OF_PHASE = {"wait": 0, "approach": 0, "descend": 0, "grasp": 1, "lift": 2, "carry": 3,

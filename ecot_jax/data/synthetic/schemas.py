@@ -27,8 +27,8 @@ import hashlib
 import numpy as np
 import tensorflow_datasets as tfds
 
-from ecot_jax.data.synthetic.episodes import Episode
-from ecot_jax.data.synthetic.world import WORKSPACE_X, WORKSPACE_Y, rpy_to_quaternion
+from ecot_jax.sim.scripted import Episode
+from ecot_jax.sim.world import WORKSPACE_X, WORKSPACE_Y, rpy_to_quaternion
 
 F = tfds.features
 BRIDGE_IMAGE = (256, 256)

@@ -21,8 +21,8 @@ from typing import Callable
 import numpy as np
 from PIL import Image
 
-from ecot_jax.data.synthetic.render import GRIPPER_LABEL, GripperPose, render_view, visible_boxes
-from ecot_jax.data.synthetic.world import Camera, Scene, sample_scene
+from ecot_jax.sim.render import GRIPPER_LABEL, GripperPose, render_view, visible_boxes
+from ecot_jax.sim.world import Camera, Scene, sample_scene
 
 _NUMBER_WORDS = ["zero", "one", "two", "three", "four", "five", "six"]
 _TEXT_ONLY = [

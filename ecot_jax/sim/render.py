@@ -6,7 +6,7 @@ polygons drawn far-to-near (painter's algorithm) with back faces culled; flat th
 top, a bowl's opening) are pushed back so that what rests on or in them is drawn over them.
 Pixel (u, v) = (column, row); a polygon vertex at (u, v) lands on pixel (round(u), round(v)).
 
->>> from ecot_jax.data.synthetic.world import Scene, TableObject, look_at_camera
+>>> from ecot_jax.sim.world import Scene, TableObject, look_at_camera
 >>> cam = look_at_camera((-0.1, 0.0, 0.45), (0.35, 0.0, 0.0), 230.0, (256, 256))
 >>> block = TableObject("block", "red", (0.35, 0.0, 0.0))
 >>> out = render_view(cam, [block], GripperPose((0.3, 0.1, 0.15), 0.0, 1.0), labels=True)
@@ -22,7 +22,7 @@ from typing import Sequence
 import numpy as np
 from PIL import Image, ImageDraw
 
-from ecot_jax.data.synthetic.world import COLOURS, TABLE_X, TABLE_Y, Camera, TableObject
+from ecot_jax.sim.world import COLOURS, TABLE_X, TABLE_Y, Camera, TableObject
 
 WALL_RGB = (196, 202, 210)
 TABLE_RGB = (178, 138, 96)

@@ -10,7 +10,7 @@ Conventions (Bridge's): `states[t] = [x, y, z, roll, pitch, yaw, opening]`, open
 command (1 open, 0 close); the last action has zero motion. T states, T actions.
 
 >>> import numpy as np
->>> from ecot_jax.data.synthetic.world import sample_scene
+>>> from ecot_jax.sim.world import sample_scene
 >>> rng = np.random.default_rng(0)
 >>> ep = script_pick_and_place(rng, sample_scene(rng))
 >>> ep.states.shape[1], ep.actions.shape == ep.states.shape, ep.phases[0], ep.phases[-1]
@@ -26,8 +26,8 @@ import math
 
 import numpy as np
 
-from ecot_jax.data.synthetic.render import GripperPose
-from ecot_jax.data.synthetic.world import Scene, TableObject
+from ecot_jax.sim.render import GripperPose
+from ecot_jax.sim.world import Scene, TableObject
 
 STEP_METRES = 0.04       # translation per step (Bridge-like 20-30 step episodes)
 STEP_RADIANS = 0.15

@@ -1,16 +1,14 @@
-"""Tiny Llama-style tokenizer for tests, trained once per test session.
+"""A tiny Llama-style tokenizer trained on ECoT-like text, for tests and benches.
 
-Import the fixtures into a test module (`from tokenizer_fixture import tiny_tokenizer,
-tiny_tokenizer_dir`) or call `build_tiny_tokenizer(out_dir)` directly.
+`build_tiny_tokenizer(out_dir)` trains it (about a second); tests get it once per session through
+the `tiny_tokenizer_dir` / `tiny_tokenizer` fixtures in tests/conftest.py.
 """
 
 from __future__ import annotations
 
 import itertools
 
-import pytest
-
-from ecot_jax.text.tokenizer import load_tokenizer, train_tiny_tokenizer
+from ecot_jax.text.tokenizer import train_tiny_tokenizer
 
 _INSTRUCTIONS = ["pick up the red cup", "put the spoon on the towel", "open the drawer", "move the pot to the left",
                  "place the carrot in the bowl", "close the microwave", "wipe the table with the sponge"]
@@ -39,13 +37,3 @@ def tiny_corpus() -> list[str]:
 
 def build_tiny_tokenizer(out_dir, vocab_size: int = 1024):
     return train_tiny_tokenizer(tiny_corpus(), out_dir, vocab_size=vocab_size)
-
-
-@pytest.fixture(scope="session")
-def tiny_tokenizer_dir(tmp_path_factory):
-    return build_tiny_tokenizer(tmp_path_factory.mktemp("tiny_tokenizer"))
-
-
-@pytest.fixture(scope="session")
-def tiny_tokenizer(tiny_tokenizer_dir):
-    return load_tokenizer(tiny_tokenizer_dir)

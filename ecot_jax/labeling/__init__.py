@@ -1,0 +1,1 @@
+"""The ECoT data-labelling pipeline (movement primitives first; more stages to come)."""
