@@ -264,10 +264,10 @@ def test_renderer_boxes_are_tight_around_visible_pixels():
     from ecot_jax.sim.scripted import script_pick_and_place
     from ecot_jax.data.synthetic.generate import bridge_main_camera
     from ecot_jax.sim.render import render_view, visible_boxes
-    from ecot_jax.sim.world import sample_scene
+    from ecot_jax.sim.tasks import sample_task
 
     rng = np.random.default_rng(3)
-    episode = script_pick_and_place(rng, sample_scene(rng))
+    episode = script_pick_and_place(rng, sample_task(rng))
     camera = bridge_main_camera(rng)
     seen = 0
     for t in range(0, episode.num_steps, 4):
@@ -503,3 +503,43 @@ def test_outdated_world_is_replaced_only_once_the_new_one_is_complete(tmp_path, 
     assert made == [(1, resolve_size("small", episodes=1))]                # its own seed and sizes
     assert read_manifest(root)["generator_version"] == GENERATOR_VERSION
     assert sorted(p.name for p in tmp_path.iterdir()) == ["world"] and not (root / "old.txt").exists()
+
+
+# ------------------------------------------------------------------------------ split hygiene
+
+def _fractal_pattern():
+    import re
+    from ecot_jax.sim.world import COLOURS, CONTAINER_KINDS, PICKABLE_KINDS
+    colour, pick, cont = "|".join(COLOURS), "|".join(PICKABLE_KINDS), "|".join(CONTAINER_KINDS)
+    return re.compile(rf"^place (?:{colour}) (?:{pick}) (?:into|onto) (?:{colour}) (?:{cont})$")
+
+
+def test_training_data_never_holds_a_held_out_object_phrasing_or_relation(world):
+    """Split hygiene over everything the generator wrote: instructions of the three robot
+    datasets (every split), the reasoning JSON and the VLM rows."""
+    from ecot_jax.sim.splits import (HELD_OUT_RELATIONS, TRAIN_RELATIONS, TRAIN_TEMPLATES,
+                                     held_out_mentions, match_instruction, parse_relational)
+    manifest = read_manifest(world)
+    instructions = []
+    for name in ("bridge_orig", "taco_play"):
+        for split in manifest["datasets"][name]["splits"]:
+            for episode in _episodes(world, name, split):
+                key = "language_instruction" if name == "bridge_orig" else "observation"
+                step = _steps(episode)[0]
+                text = step[key] if name == "bridge_orig" else step[key]["natural_language_instruction"]
+                instructions.append(text.decode())
+    assert len(instructions) == SIZE.bridge_episodes + SIZE.taco_episodes
+    for instruction in instructions:
+        matched = match_instruction(instruction)
+        assert matched is not None and matched[0] in TRAIN_TEMPLATES, instruction
+        relation = parse_relational(matched[1])
+        if relation is not None:
+            assert relation[1:] in TRAIN_RELATIONS and relation[1:] not in HELD_OUT_RELATIONS
+    fractal = [_steps(e)[0]["observation"]["natural_language_instruction"].decode()
+               for e in _episodes(world, "fractal20220817_data")]
+    assert fractal and all(_fractal_pattern().match(text) for text in fractal), fractal
+    texts = instructions + fractal + [(world / "embodied_features_bridge.json").read_text(),
+                                      (world / "vlm" / "llava_synthetic.json").read_text()]
+    assert [held_out_mentions(text) for text in texts] == [[]] * len(texts)
+    # The check itself finds held-out pairs where they are named.
+    assert held_out_mentions('{"answer": "The block is purple."}') == ["purple block"]

@@ -10,9 +10,9 @@ Conventions (Bridge's): `states[t] = [x, y, z, roll, pitch, yaw, opening]`, open
 command (1 open, 0 close); the last action has zero motion. T states, T actions.
 
 >>> import numpy as np
->>> from ecot_jax.sim.world import sample_scene
+>>> from ecot_jax.sim.tasks import sample_task
 >>> rng = np.random.default_rng(0)
->>> ep = script_pick_and_place(rng, sample_scene(rng))
+>>> ep = script_pick_and_place(rng, sample_task(rng))
 >>> ep.states.shape[1], ep.actions.shape == ep.states.shape, ep.phases[0], ep.phases[-1]
 (7, True, 'wait', 'done')
 >>> bool(np.allclose(ep.states[1:, :6] - ep.states[:-1, :6], ep.actions[:-1, :6], atol=1e-6))
@@ -27,6 +27,7 @@ import math
 import numpy as np
 
 from ecot_jax.sim.render import GripperPose
+from ecot_jax.sim.tasks import Task
 from ecot_jax.sim.world import Scene, TableObject
 
 STEP_METRES = 0.04       # translation per step (Bridge-like 20-30 step episodes)
@@ -69,14 +70,6 @@ class Episode:
         return GripperPose(tuple(float(v) for v in state[:3]), float(state[5]), float(state[6]))
 
 
-def _instruction(rng: np.random.Generator, target: TableObject, container: TableObject) -> str:
-    preposition = "in" if container.kind == "bowl" else "on"
-    templates = [f"put {{t}} {preposition} {{c}}", f"place {{t}} {preposition} {{c}}",
-                 "move {t} to {c}", "pick up {t} and put it " + preposition + " {c}"]
-    template = templates[int(rng.integers(len(templates)))]
-    return template.format(t=target.phrase, c=container.phrase)
-
-
 def _grasp_yaw(current: float, obj: TableObject) -> float:
     """A block can be grasped across either pair of faces: take the one nearest the current yaw."""
     if obj.kind != "block":
@@ -90,17 +83,11 @@ def _hold_opening(obj: TableObject) -> float:
     return (2 * obj.radius - 0.008) / 0.06
 
 
-def script_pick_and_place(rng: np.random.Generator, scene: Scene) -> Episode:
-    """Pick a random pickable object of `scene` and put it in/on a random container."""
-    pickables = [i for i, o in enumerate(scene.objects) if not o.is_container]
-    containers = [i for i, o in enumerate(scene.objects) if o.is_container]
-    if not pickables or not containers:
-        raise ValueError("a pick-and-place scene needs a pickable object and a container; "
-                         f"got {[o.phrase for o in scene.objects]}")
-    target_index = pickables[int(rng.integers(len(pickables)))]
-    container_index = containers[int(rng.integers(len(containers)))]
-    target, container = scene.objects[target_index], scene.objects[container_index]
-    instruction = _instruction(rng, target, container)
+def script_pick_and_place(rng: np.random.Generator, task: Task) -> Episode:
+    """Put `task.target` in/on `task.container`."""
+    scene, target_index, container_index = task.scene, task.target_index, task.container_index
+    target, container = task.target, task.container
+    instruction = task.instruction
 
     pose = np.array([rng.uniform(0.26, 0.40), rng.uniform(-0.10, 0.10), rng.uniform(0.12, 0.18),
                      0.0, 0.0, rng.uniform(-0.3, 0.3)])

@@ -162,20 +162,51 @@ def jittered_camera(rng: np.random.Generator, eye, target, focal: float,
 
 
 def sample_scene(rng: np.random.Generator, min_objects: int = 3, max_objects: int = 5,
-                 max_tries: int = 100) -> Scene:
-    """3-5 distinct (colour, kind) objects, at least one pickable and one container, not
-    overlapping, inside the workspace. Deterministic given the generator state."""
+                 max_tries: int = 100, *, exclude: frozenset = frozenset()) -> Scene:
+    """3-5 objects of distinct colours, at least one pickable and one container, not
+    overlapping, inside the workspace, none of them a (colour, kind) pair in `exclude`.
+    Deterministic given the generator state. (Training scenes come from `tasks.py`, which
+    passes the held-out pairs of `splits.py` as `exclude`.)"""
     count = int(rng.integers(min_objects, max_objects + 1))
     kinds = [str(rng.choice(PICKABLE_KINDS)), str(rng.choice(CONTAINER_KINDS))]
     kinds += [str(rng.choice(PICKABLE_KINDS + CONTAINER_KINDS)) for _ in range(count - 2)]
-    colour_names = list(COLOURS)
-    colours = [colour_names[i] for i in rng.permutation(len(colour_names))[:count]]
+    return compose_scene(rng, kinds, assign_colours(rng, kinds, exclude), max_tries)
+
+
+def assign_colours(rng: np.random.Generator, kinds: Sequence[str], exclude: frozenset = frozenset(),
+                   fixed: dict | None = None, distinct: bool = True) -> list[str]:
+    """A colour per kind, none forming an `exclude` pair; colours are all distinct when
+    `distinct` (else only the (colour, kind) pairs are). `fixed` {index: colour} are kept."""
+    fixed = fixed or {}
+    names = list(COLOURS)
+    for _ in range(200):
+        colours, used = [], set()
+        order = [names[i] for i in rng.permutation(len(names))]
+        for index, kind in enumerate(kinds):
+            if index in fixed:
+                choice = fixed[index]
+            else:
+                options = [c for c in order if (c, kind) not in exclude
+                           and (c not in used if distinct else (c, kind) not in used)]
+                if not options:
+                    break
+                choice = options[int(rng.integers(len(options)))] if not distinct else options[0]
+            colours.append(choice)
+            used.add(choice if distinct else (choice, kind))
+        if len(colours) == len(kinds):
+            return colours
+    raise RuntimeError(f"no colours for kinds {list(kinds)} avoid {sorted(exclude)}")
+
+
+def compose_scene(rng: np.random.Generator, kinds: Sequence[str], colours: Sequence[str],
+                  max_tries: int = 100) -> Scene:
+    """Place the given (kind, colour) objects without overlap in the workspace, in a random order."""
     for _ in range(max_tries):
         objects = _place(rng, kinds, colours)
         if objects is not None:
             order = rng.permutation(len(objects))
             return Scene(tuple(objects[i] for i in order))
-    raise RuntimeError(f"could not place {kinds} without overlap in {max_tries} tries; "
+    raise RuntimeError(f"could not place {list(kinds)} without overlap in {max_tries} tries; "
                        "lower max_objects or widen the workspace")
 
 

@@ -1,6 +1,7 @@
 """Generates one complete synthetic world into a directory (see `ensure_synthetic` for the
-idempotent, atomic entry point). Owns the camera rigs of each dataset, the random streams and
-the layout (docs/interfaces.md section 4):
+idempotent, atomic entry point). Owns the random streams and the layout (docs/interfaces.md
+section 4); cameras come from `ecot_jax.sim.cameras`, tasks (respecting the held-out splits of
+`ecot_jax.sim.splits`) from `ecot_jax.sim.tasks`:
 
     tfds/bridge_orig/1.0.0/  tfds/fractal20220817_data/0.1.0/  tfds/taco_play/0.1.0/
     embodied_features_bridge.json   vlm/llava_synthetic.json   vlm/images/   tokenizer/
@@ -14,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 from typing import Callable
 
@@ -30,7 +30,9 @@ from ecot_jax.data.synthetic.reasoning import chain_corpus, episode_record
 from ecot_jax.sim.render import render_view, visible_boxes
 from ecot_jax.data.synthetic.rlds_writer import write_tfds
 from ecot_jax.data.synthetic.vlm import row_texts, vlm_rows
-from ecot_jax.sim.world import Camera, jittered_camera, look_at_camera, sample_scene
+from ecot_jax.sim.cameras import (bridge_main_camera, bridge_side_camera, camera_rng as _camera_rng,
+                                  fractal_camera, taco_static_camera, taco_wrist_camera)
+from ecot_jax.sim.tasks import sample_task
 
 
 def _tokenizer_corpus(records: dict, instructions: list[str], vlm_texts: list[str]) -> list[str]:
@@ -53,38 +55,6 @@ def _tokenizer_corpus(records: dict, instructions: list[str], vlm_texts: list[st
     return texts + [str(i) for i in range(256)]
 
 
-# Camera rigs: a fixed nominal pose per dataset, jittered per episode.
-def bridge_main_camera(rng) -> Camera:
-    return jittered_camera(rng, (-0.05, 0.0, 0.45), (0.36, 0.0, 0.05), 250.0, schemas.BRIDGE_IMAGE)
-
-
-def bridge_side_camera(rng) -> Camera:
-    return jittered_camera(rng, (0.36, 0.48, 0.34), (0.36, 0.0, 0.02), 230.0, schemas.BRIDGE_IMAGE)
-
-
-def fractal_camera(rng) -> Camera:
-    return jittered_camera(rng, (-0.07, 0.0, 0.48), (0.36, 0.0, 0.05), 260.0, schemas.FRACTAL_IMAGE)
-
-
-def taco_static_camera(rng) -> Camera:
-    return jittered_camera(rng, (0.80, -0.05, 0.42), (0.36, 0.0, 0.0), 140.0, schemas.TACO_STATIC)
-
-
-def taco_wrist_camera(episode: Episode, step: int) -> Camera:
-    """Rides on the wrist, behind and above the fingers, looking down past them."""
-    x, y, z, _, _, yaw, _ = (float(v) for v in episode.states[step])
-    c, s = math.cos(yaw), math.sin(yaw)
-    eye = (x - 0.05 * c, y - 0.05 * s, z + 0.10)
-    target = (x + 0.06 * c, y + 0.06 * s, z - 0.06)
-    return look_at_camera(eye, target, 55.0, schemas.TACO_GRIPPER)
-
-
-def _camera_rng(seed: int, dataset: str, index: int) -> np.random.Generator:
-    """Per-episode camera jitter, independent of the order TFDS consumes the examples in."""
-    code = {"bridge_orig": 1, "fractal20220817_data": 2, "taco_play": 3, "vlm": 4}[dataset]
-    return np.random.default_rng([seed, code, index])
-
-
 def _split_counts(total: int, held_out: str) -> dict[str, int]:
     held = max(1, total // 8) if total >= 3 else 0
     return {"train": total - held, held_out: held} if held else {"train": total}
@@ -93,7 +63,7 @@ def _split_counts(total: int, held_out: str) -> dict[str, int]:
 def _episodes(rng, count: int) -> list[Episode]:
     episodes = []
     for _ in range(count):
-        episodes.append(script_pick_and_place(rng, sample_scene(rng)))
+        episodes.append(script_pick_and_place(rng, sample_task(rng, "training")))
     return episodes
 
 
@@ -138,7 +108,7 @@ def _taco_examples(seed, episodes, first_index: int, texts: list, tick):
         for t in range(episode.num_steps):
             objects = episode.objects_at(t)
             view = render_view(static, objects, episode.gripper_at(t), depth=True)
-            wrist = render_view(taco_wrist_camera(episode, t), objects, None, depth=True)
+            wrist = render_view(taco_wrist_camera(episode.states[t]), objects, None, depth=True)
             rgb_static.append(view.image)
             depth_static.append(view.depth)
             rgb_wrist.append(wrist.image)

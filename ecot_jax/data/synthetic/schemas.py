@@ -28,13 +28,10 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from ecot_jax.sim.scripted import Episode
+from ecot_jax.sim.cameras import BRIDGE_IMAGE, FRACTAL_IMAGE, TACO_GRIPPER, TACO_STATIC
 from ecot_jax.sim.world import WORKSPACE_X, WORKSPACE_Y, rpy_to_quaternion
 
 F = tfds.features
-BRIDGE_IMAGE = (256, 256)
-FRACTAL_IMAGE = (256, 320)
-TACO_STATIC = (150, 200)
-TACO_GRIPPER = (84, 84)
 # CALVIN scales relative actions to about [-1, 1] and clips; our steps are larger than CALVIN's
 # (0.02 m, 0.05 rad) units, so these divisors keep every synthetic step unclipped.
 TACO_REL_POS_SCALE = 0.06

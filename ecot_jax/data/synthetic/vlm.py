@@ -22,7 +22,8 @@ import numpy as np
 from PIL import Image
 
 from ecot_jax.sim.render import GRIPPER_LABEL, GripperPose, render_view, visible_boxes
-from ecot_jax.sim.world import Camera, Scene, sample_scene
+from ecot_jax.sim.tasks import training_scene
+from ecot_jax.sim.world import Camera, Scene
 
 _NUMBER_WORDS = ["zero", "one", "two", "three", "four", "five", "six"]
 _TEXT_ONLY = [
@@ -71,7 +72,7 @@ def scene_questions(rng: np.random.Generator, scene: Scene, boxes: list[list],
 
 def scene_row(rng: np.random.Generator, index: int, camera: Camera, images_dir: str) -> dict:
     """Render a fresh scene, save its JPEG and return a 1-3 turn conversation about it."""
-    scene = sample_scene(rng)
+    scene = training_scene(rng)
     gripper = None
     if rng.uniform() < 0.7:
         gripper = GripperPose((rng.uniform(0.26, 0.42), rng.uniform(-0.12, 0.12), rng.uniform(0.06, 0.16)),
