@@ -261,14 +261,13 @@ def test_json_boxes_cover_the_object_in_the_decoded_image(world):
 
 
 def test_renderer_boxes_are_tight_around_visible_pixels():
-    from ecot_jax.sim.scripted import script_pick_and_place
-    from ecot_jax.data.synthetic.generate import bridge_main_camera
+    from ecot_jax.sim.env import TabletopEnv, episode_cameras
+    from ecot_jax.sim.expert import record_episode
     from ecot_jax.sim.render import render_view, visible_boxes
-    from ecot_jax.sim.tasks import sample_task
+    from ecot_jax.sim.tasks import suite_task
 
-    rng = np.random.default_rng(3)
-    episode = script_pick_and_place(rng, sample_task(rng))
-    camera = bridge_main_camera(rng)
+    episode = record_episode(TabletopEnv(render=False), 3, suite_task("clutter", 3))
+    camera = episode_cameras(episode.seed)[0]
     seen = 0
     for t in range(0, episode.num_steps, 4):
         objects = episode.objects_at(t)
@@ -543,3 +542,32 @@ def test_training_data_never_holds_a_held_out_object_phrasing_or_relation(world)
     assert [held_out_mentions(text) for text in texts] == [[]] * len(texts)
     # The check itself finds held-out pairs where they are named.
     assert held_out_mentions('{"answer": "The block is purple."}') == ["purple block"]
+
+
+def test_bridge_episodes_are_expert_recordings_that_replay_in_the_simulator(world):
+    """The written Bridge episodes are the simulator's expert episodes: re-recording the same
+    stream gives the written states and actions, and the written actions replayed open-loop in
+    `TabletopEnv` reproduce the written states (step 0's action is zeroed in Bridge's format,
+    so the replay uses the expert's no-motion, gripper-open first step there)."""
+    from ecot_jax.data.synthetic import generate
+    from ecot_jax.sim.env import TabletopEnv
+
+    rng = np.random.default_rng(np.random.SeedSequence(SEED).spawn(4)[0])
+    recorded = generate._episodes(rng, SIZE.bridge_episodes, SEED, "bridge_orig")
+    written = {(e["episode_metadata"]["file_path"].decode(), int(e["episode_metadata"]["episode_id"])): e
+               for split in ("train", "val") for e in _episodes(world, "bridge_orig", split)}
+    env = TabletopEnv(render=False, end_on_success=False)
+    for index, episode in enumerate(recorded):
+        steps = _steps(written[(f"/synthetic/bridge/scene_{index // 3:04d}.npy", index % 3)])
+        states = np.stack([s["observation"]["state"] for s in steps])
+        actions = np.stack([s["action"] for s in steps])
+        np.testing.assert_array_equal(states, episode.states)
+        np.testing.assert_array_equal(actions[1:-1], episode.actions[1:-1])
+        assert steps[0]["language_instruction"].decode() == episode.instruction
+        actions[0] = [0, 0, 0, 0, 0, 0, 1]
+        env.reset(episode.seed, episode.task)
+        replayed = [env.state.proprio]
+        for action in actions[:-1]:
+            replayed.append(env.step(action)[0].proprio)
+        np.testing.assert_array_equal(np.stack(replayed), states)
+        assert env.success()

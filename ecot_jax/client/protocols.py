@@ -22,7 +22,8 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-END_REASONS = ("success", "timeout", "dropped", "off_table", "invalid_action")
+END_REASONS = ("success", "timeout", "dropped", "off_table", "invalid_action", "wrong_container",
+               "wrong_object")
 
 
 @dataclasses.dataclass(frozen=True)

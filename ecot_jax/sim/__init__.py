@@ -1,2 +1,4 @@
-"""The tabletop world: geometry, cameras, renderer, scripted motion (numpy only; knows nothing of
-models or data formats). `ecot_jax.data.synthetic` records it into training formats."""
+"""The tabletop world and simulator (numpy only; knows nothing of models or data formats):
+geometry (`world`), cameras (`cameras`), pixels (`render`), held-out splits (`splits`), tasks and
+suites (`tasks`), kinematics (`dynamics`), the env (`env`) and the scripted expert (`expert`).
+`ecot_jax.data.synthetic` records the expert acting in the env into training formats."""

@@ -9,10 +9,10 @@ LLaVA-format vision-language set and a tiny tokenizer trained on all of their te
     root = ensure_synthetic("data/synthetic")        # generates once, then returns at once
     python -m ecot_jax.data.synthetic --out DIR [--episodes N] [--seed S] [--size small|medium]
 
-Modules: `world` (objects, scenes, cameras), `render` (pixels and pixel ground truth),
-`episodes` (scripted motion), `primitives` (ECoT movement-primitive rule), `reasoning`
-(reasoning JSON), `schemas` + `rlds_writer` (TFDS builds), `vlm` (LLaVA rows), `generate`
-(one whole world), and here the idempotent, atomic `ensure_synthetic`.
+The episodes are recordings of the simulator's scripted expert (`ecot_jax.sim.expert` acting in
+`ecot_jax.sim.env.TabletopEnv` on training tasks of `ecot_jax.sim.tasks`); this package only
+writes them: `reasoning` (reasoning JSON), `schemas` + `rlds_writer` (TFDS builds), `vlm` (LLaVA
+rows), `generate` (one whole world), and here the idempotent, atomic `ensure_synthetic`.
 """
 
 from __future__ import annotations

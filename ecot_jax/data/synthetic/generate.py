@@ -23,15 +23,16 @@ import tensorflow_datasets as tfds
 from tqdm.auto import tqdm
 
 from ecot_jax.data.synthetic import schemas
-from ecot_jax.sim.scripted import Episode, script_pick_and_place
 from ecot_jax.data.synthetic.layout import (DATASET_VERSIONS, EPISODES_PER_FILE, GENERATOR_VERSION,
                                             MANIFEST, WorldSize, resolve_size)
 from ecot_jax.data.synthetic.reasoning import chain_corpus, episode_record
 from ecot_jax.sim.render import render_view, visible_boxes
 from ecot_jax.data.synthetic.rlds_writer import write_tfds
 from ecot_jax.data.synthetic.vlm import row_texts, vlm_rows
-from ecot_jax.sim.cameras import (bridge_main_camera, bridge_side_camera, camera_rng as _camera_rng,
-                                  fractal_camera, taco_static_camera, taco_wrist_camera)
+from ecot_jax.sim.cameras import (bridge_main_camera, camera_rng as _camera_rng, fractal_camera,
+                                  taco_static_camera, taco_wrist_camera)
+from ecot_jax.sim.env import TabletopEnv, episode_cameras
+from ecot_jax.sim.expert import Episode, record_episode
 from ecot_jax.sim.tasks import sample_task
 
 
@@ -60,18 +61,25 @@ def _split_counts(total: int, held_out: str) -> dict[str, int]:
     return {"train": total - held, held_out: held} if held else {"train": total}
 
 
-def _episodes(rng, count: int) -> list[Episode]:
-    episodes = []
-    for _ in range(count):
-        episodes.append(script_pick_and_place(rng, sample_task(rng, "training")))
-    return episodes
+_DATASET_CODES = {"bridge_orig": 1, "fractal20220817_data": 2, "taco_play": 3}
+
+
+def episode_seed(seed: int, dataset: str, index: int) -> int:
+    """The simulator seed (cameras, start pose, expert choices) of a recorded episode."""
+    return int(np.random.SeedSequence([seed, _DATASET_CODES[dataset], index]).generate_state(1)[0])
+
+
+def _episodes(rng, count: int, seed: int, dataset: str) -> list[Episode]:
+    """`count` expert episodes on training tasks, recorded in the simulator (no rendering)."""
+    env = TabletopEnv(view="train", render=False)
+    return [record_episode(env, episode_seed(seed, dataset, index), sample_task(rng, "training"))
+            for index in range(count)]
 
 
 def _bridge_examples(seed, episodes, first_index: int, records: dict, texts: list, tick):
     for offset, episode in enumerate(episodes):
         index = first_index + offset
-        rng = _camera_rng(seed, "bridge_orig", index)
-        main, side = bridge_main_camera(rng), bridge_side_camera(rng)
+        main, side = episode_cameras(episode.seed, episode.view)    # the env's own cameras
         image_0, image_1, boxes = [], [], []
         for t in range(episode.num_steps):
             objects, gripper = episode.objects_at(t), episode.gripper_at(t)
@@ -82,7 +90,7 @@ def _bridge_examples(seed, episodes, first_index: int, records: dict, texts: lis
         file_path = f"/synthetic/bridge/scene_{index // EPISODES_PER_FILE:04d}.npy"
         episode_id = index % EPISODES_PER_FILE
         record = episode_record(episode, file_path=file_path, episode_id=episode_id,
-                                gripper_pixels=main.project(episode.states[:, :3]),
+                                gripper_pixels=main.project(episode.poses[:, :3]),
                                 bboxes=boxes, caption=episode.scene.describe())
         records.setdefault(file_path, {})[str(episode_id)] = record
         texts.append(episode.instruction)
@@ -146,7 +154,7 @@ def generate_world(out_dir: str, *, seed: int = 0, size: str | WorldSize = "smal
     splits: dict[str, dict[str, int]] = {}
 
     bridge_counts = _split_counts(sizes.bridge_episodes, "val")
-    bridge_eps = _split(_episodes(bridge_rng, sizes.bridge_episodes), bridge_counts)
+    bridge_eps = _split(_episodes(bridge_rng, sizes.bridge_episodes, seed, "bridge_orig"), bridge_counts)
     records: dict = {}
     bar.set_postfix_str("bridge_orig")
     first = {"train": 0, "val": bridge_counts["train"]}
@@ -156,7 +164,7 @@ def generate_world(out_dir: str, *, seed: int = 0, size: str | WorldSize = "smal
     splits["bridge_orig"] = bridge_counts
 
     bar.set_postfix_str("fractal20220817_data")
-    fractal_eps = _episodes(fractal_rng, sizes.fractal_episodes)
+    fractal_eps = _episodes(fractal_rng, sizes.fractal_episodes, seed, "fractal20220817_data")
     write_tfds("fractal20220817_data", DATASET_VERSIONS["fractal20220817_data"],
                schemas.fractal_features(), {"train": _fractal_examples(seed, fractal_eps, texts, tick)},
                data_dir=data_dir)
@@ -164,7 +172,7 @@ def generate_world(out_dir: str, *, seed: int = 0, size: str | WorldSize = "smal
 
     bar.set_postfix_str("taco_play")
     taco_counts = _split_counts(sizes.taco_episodes, "test")
-    taco_eps = _split(_episodes(taco_rng, sizes.taco_episodes), taco_counts)
+    taco_eps = _split(_episodes(taco_rng, sizes.taco_episodes, seed, "taco_play"), taco_counts)
     taco_first = {"train": 0, "test": taco_counts["train"]}
     write_tfds("taco_play", DATASET_VERSIONS["taco_play"], schemas.taco_features(),
                {name: _taco_examples(seed, eps, taco_first[name], texts, tick)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ecot_jax.sim.scripted import Episode
+from ecot_jax.sim.expert import Episode
 from ecot_jax.labeling.primitives import movement_primitives
 
 # The high-level steps in order; each phase of the script maps onto one of them.

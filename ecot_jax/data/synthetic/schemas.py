@@ -27,7 +27,7 @@ import hashlib
 import numpy as np
 import tensorflow_datasets as tfds
 
-from ecot_jax.sim.scripted import Episode
+from ecot_jax.sim.expert import Episode
 from ecot_jax.sim.cameras import BRIDGE_IMAGE, FRACTAL_IMAGE, TACO_GRIPPER, TACO_STATIC
 from ecot_jax.sim.world import WORKSPACE_X, WORKSPACE_Y, rpy_to_quaternion
 
