@@ -88,6 +88,8 @@ class TabletopEnv:
         self.cameras: tuple[Camera, Camera] | None = None
         self.episode = 0          # counts resets; experts watch it to know an episode is new
         self.done = True
+        self._expert = None       # the expert following this episode (`expert.expert_for`)
+        self._expert_episode = -1
 
     # -------------------------------------------------------------------------- episode
     def reset(self, seed: int, task: Any = None) -> Observation:

@@ -267,7 +267,7 @@ def record_episode(env: TabletopEnv, seed: int, task: Task) -> Episode:
 
 def expert_for(env: TabletopEnv) -> Expert:
     """The expert following `env`'s current episode (a new one after each reset)."""
-    expert = getattr(env, "_expert", None)
+    expert = env._expert
     if expert is None or env._expert_episode != env.episode:
         expert = Expert(env.task, env.seed)
         env._expert, env._expert_episode = expert, env.episode
