@@ -230,3 +230,28 @@ def test_env_is_deterministic_per_seed():
         TabletopEnv(view="top")
     with pytest.raises(TypeError, match="Task"):
         first.reset(0, "put the red block in the bowl")
+
+
+@pytest.mark.parametrize("perturbation", ["drop_while_carrying", "target_moved_before_grasp"])
+def test_expert_replans_from_the_current_state(perturbation):
+    """Not an open-loop replay: the expert recovers when the world stops matching its plan."""
+    from ecot_jax.sim.expert import Expert
+
+    for seed, task in make_suite("clutter", episodes=20):
+        env = TabletopEnv(render=False, end_on_success=False)
+        env.reset(seed, task)
+        expert, state, perturbed = Expert(task, seed), env.state, False
+        for _ in range(150):
+            action, phase = expert.act(state)
+            if phase == "done":
+                break
+            if not perturbed and perturbation == "drop_while_carrying" and phase == "carry":
+                action = _act(gripper=OPEN)              # the object slips out
+                perturbed = True
+            elif not perturbed and perturbation == "target_moved_before_grasp" and phase == "descend":
+                target = state.objects[task.target_index]
+                x, y, _ = target.position                 # someone slides it 3 cm aside
+                state.objects[task.target_index] = target.moved_to((x - 0.03, y, 0.0))
+                perturbed = True
+            advance(state, action)
+        assert perturbed and phase == "done" and env.success(), (seed, task.instruction)
