@@ -291,7 +291,6 @@ class ExpertBatchPolicy:
         acts = []
         for slot in slots:
             env = self.envs[slot]
-            action, phase = expert_for(env).act(env.state)
-            acts.append(PolicyAct(action=action, chain_text="", action_valid=True,
-                                  timings={"phase": phase}))
+            action, _ = expert_for(env).act(env.state)
+            acts.append(PolicyAct(action=action, chain_text="", action_valid=True))
         return acts
