@@ -149,3 +149,44 @@ def test_peak_memory_stays_small_while_caching_a_larger_file(tmp_path):
     tracemalloc.stop()
     assert size > 10e6 and lookup.coverage.num_steps == 400 * 120
     assert peak < 0.5 * size, (peak, size)
+
+
+def test_mistyped_steps_are_skipped_counted_and_named_by_episode_and_step(tmp_path):
+    """`plan: 5`, `task: [..]`, `move: null`, a 2-number box, a 3-number gripper point: each step
+    whose chain would read one is skipped (no reasoning there), counted and named; the rest stay."""
+    good = episode(8, range(8), "g")
+    bad = episode(8, range(8), "x")
+    bad["reasoning"]["0"]["plan"] = 5
+    bad["reasoning"]["1"]["task"] = ["a", "b"]
+    bad["reasoning"]["2"]["move"] = None
+    bad["features"]["bboxes"][3] = [[0.9, "the spoon", [1, 2]]]
+    bad["features"]["gripper_position"][7] = [1, 2, 3]       # read by the chains of steps 3..7
+    data = {"/data/good.pkl": {"0": good}, "/data/bad.pkl": {"5": bad},
+            "/data/feat.pkl": {"1": dict(episode(2, range(2), "f"), features=["not", "an", "object"])}}
+    path = tmp_path / "mistyped.json"
+    path.write_text(json.dumps(data))
+    lookup = load_reasoning(str(path), cache_dir=str(tmp_path / "c"))
+    assert lookup.coverage.num_bad_steps == 8 + 2
+    assert lookup.coverage.num_steps == 8
+    bad_steps = {(f, e, s): reason for f, e, s, reason in lookup.bad_steps()}
+    assert bad_steps[("/data/bad.pkl", "5", "0")] == "'plan' must be a string, got int 5"
+    assert bad_steps[("/data/bad.pkl", "5", "1")] == "'task' must be a string, got list ['a', 'b']"
+    assert bad_steps[("/data/bad.pkl", "5", "2")] == "'move' must be a string, got NoneType None"
+    assert "bboxes[3][0]" in bad_steps[("/data/bad.pkl", "5", "3")]
+    assert all("gripper_position[7]" in bad_steps[("/data/bad.pkl", "5", str(k))] for k in range(4, 8))
+    assert "'features' must be an object" in bad_steps[("/data/feat.pkl", "1", "0")]
+    # Skipped steps join to nothing (action-only examples); good steps are untouched.
+    assert lookup.step("/data/bad.pkl", 5, 2)[0] is None
+    assert lookup.step("/data/good.pkl", 0, 2)[0] == step_record("g@2")
+    summary = lookup.summary()
+    assert "10 malformed steps skipped" in summary and "episode '/data/bad.pkl' id 5 step 0" in summary
+
+
+def test_a_file_of_only_mistyped_steps_is_an_error(tmp_path):
+    record = episode(2, range(2), "x")
+    for step in record["reasoning"].values():
+        step["move"] = None
+    path = tmp_path / "all_bad.json"
+    path.write_text(json.dumps({"/f.pkl": {"0": record}}))
+    with pytest.raises(ReasoningFileError, match=r"none of its 2 reasoning steps.*'/f.pkl' id 0 step 0: 'move'"):
+        load_reasoning(str(path), cache_dir=str(tmp_path / "c"))

@@ -58,7 +58,6 @@ def test_numpy_features_print_like_json_values():
 
 def test_strict_leaves_empty_tags_out():
     assert build_chain(RECORD, {"bboxes": FEATURES["bboxes"]}, 1, strict=True) == f"{HEAD} {REASONS}"
-    assert build_chain(dict(RECORD, plan=None), FEATURES, 0).startswith("TASK: Put the spoon on the towel. PLAN: None ")
     assert build_chain(dict(RECORD, plan=None), FEATURES, 0, strict=True).startswith(
         "TASK: Put the spoon on the towel. VISIBLE OBJECTS: ")
     record = dict(RECORD, plan="  ")
@@ -92,6 +91,9 @@ def test_errors_name_the_problem():
         build_chain(RECORD, FEATURES, 0, layout="fancy")
     with pytest.raises(ValueError, match="Unknown chain tag"):
         build_chain(RECORD, FEATURES, 0, drop_tags={"OBJECTS:"})
+    for bad in (None, 5, ["a", "b"]):  # never `PLAN: None` / `PLAN: ['a', 'b']` training text
+        with pytest.raises(ValueError, match=r"step 0: 'plan' must be a string, got"):
+            build_chain(dict(RECORD, plan=bad), FEATURES, 0)
     with pytest.raises(ValueError, match=r"gripper_position'\]\[1\]"):
         build_chain(RECORD, {"gripper_position": [[1, 2], [3]]}, 0)
 

@@ -329,7 +329,7 @@ def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = Tr
     reasoning = None
     if any(entry.reasoning for entry in mixture.entries) and robot_rows:
         reasoning = _reasoning_lookup(data_config.reasoning_json, cache_dir(data_config))
-        print(f"reasoning {data_config.reasoning_json}: {reasoning.coverage}", flush=True)
+        print(f"reasoning {reasoning.summary()}", flush=True)
 
     # Checks chain_layout / reasoning_join now, before the robot pipeline is built.
     host_batcher = HostBatcher(data_config, batcher, mixture, reasoning, vlm_source, seed)

@@ -42,12 +42,14 @@ from typing import Any, Iterator
 
 import msgpack
 
+from ecot_jax.data.reasoning_schema import bad_feature_steps, features_problem, step_problem
 from ecot_jax.fileio import atomic_path
 
-CACHE_FORMAT_VERSION = "2"
+CACHE_FORMAT_VERSION = "3"
 _HEAD_HASH_BYTES = 1 << 20
 _READ_CHARS = 1 << 18
 _DECODED_EPISODES_KEPT = 4096
+_BAD_STEPS_SHOWN = 5
 
 log = logging.getLogger(__name__)
 
@@ -142,9 +144,31 @@ def source_fingerprint(path: str) -> str:
     return f"{stat.st_size}-{stat.st_mtime_ns}-{head}"
 
 
-def _pack_episode(record: dict) -> bytes:
-    compact = {"reasoning": record.get("reasoning") or {}, "features": record.get("features")}
+def _pack_episode(reasoning: dict, features: dict | None) -> bytes:
+    compact = {"reasoning": reasoning, "features": features}
     return zlib.compress(msgpack.packb(compact, use_bin_type=True), 3)
+
+
+def checked_steps(record: dict) -> tuple[dict, dict[str, str]]:
+    """(the well-formed steps of one episode record, `{step key: reason}` for the others).
+
+    A bad step is left out, so the join finds no reasoning there and the frame trains as an
+    action-only example (like a frame the file does not cover).
+    """
+    steps = record.get("reasoning") or {}
+    whole = features_problem(record.get("features"))
+    bad_features = {} if whole else bad_feature_steps(record.get("features"))
+    good, bad = {}, {}
+    for key, step_record in steps.items():
+        if not str(key).isdigit():
+            bad[str(key)] = f"step key {key!r} is not a step index"
+            continue
+        problem = whole or step_problem(step_record) or bad_features.get(int(key))
+        if problem:
+            bad[str(key)] = problem
+        else:
+            good[str(int(key))] = step_record
+    return good, bad
 
 
 def _unpack_episode(blob: bytes) -> dict:
@@ -181,8 +205,9 @@ def build_cache(json_path: str, cache_path: str) -> None:
             " blob BLOB, PRIMARY KEY (file_path, episode_id))"
         )
         connection.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT)")
-        num_records = num_episodes = num_steps = 0
-        rows, pending_bytes = [], 0
+        connection.execute("CREATE TABLE bad_steps (file_path TEXT, episode_id TEXT, step TEXT, reason TEXT)")
+        num_records = num_episodes = num_steps = num_bad = 0
+        rows, bad_rows, pending_bytes = [], [], 0
         for file_path, episodes in iter_top_level_items(json_path):
             if not isinstance(episodes, dict):
                 raise ReasoningFileError(
@@ -195,17 +220,29 @@ def build_cache(json_path: str, cache_path: str) -> None:
                         f"{json_path}: episode {file_path!r}/{episode_id!r} must be an object with "
                         "a 'reasoning' object keyed by step"
                     )
-                steps = sum(isinstance(v, dict) for v in (record.get("reasoning") or {}).values())
-                blob = _pack_episode(record)
+                good, bad = checked_steps(record)
+                steps = len(good)
+                features = record.get("features") if features_problem(record.get("features")) is None else None
+                blob = _pack_episode(good, features)
                 rows.append((file_path, str(episode_id), steps, blob))
+                bad_rows.extend((file_path, str(episode_id), key, reason) for key, reason in bad.items())
+                num_bad += len(bad)
                 pending_bytes += len(blob)
                 num_records += 1
                 num_episodes += steps > 0
                 num_steps += steps
             if pending_bytes >= 1 << 20:
                 connection.executemany("INSERT OR REPLACE INTO episodes VALUES (?, ?, ?, ?)", rows)
-                rows, pending_bytes = [], 0
+                connection.executemany("INSERT INTO bad_steps VALUES (?, ?, ?, ?)", bad_rows)
+                rows, bad_rows, pending_bytes = [], [], 0
         connection.executemany("INSERT OR REPLACE INTO episodes VALUES (?, ?, ?, ?)", rows)
+        connection.executemany("INSERT INTO bad_steps VALUES (?, ?, ?, ?)", bad_rows)
+        if num_bad and not num_steps:
+            connection.close()
+            raise ReasoningFileError(
+                f"{json_path}: none of its {num_bad:,} reasoning steps is well-formed, e.g. "
+                + _describe_bad(bad_rows[:_BAD_STEPS_SHOWN]) + "; fix the file's types "
+                "(six string fields per step, boxes [score, phrase, [4 ints]], points [x, y] ints)")
         meta = {
             "format_version": CACHE_FORMAT_VERSION,
             "source": os.path.abspath(json_path),
@@ -213,10 +250,16 @@ def build_cache(json_path: str, cache_path: str) -> None:
             "num_records": str(num_records),
             "num_episodes": str(num_episodes),
             "num_steps": str(num_steps),
+            "num_bad_steps": str(num_bad),
         }
         connection.executemany("INSERT INTO meta VALUES (?, ?)", list(meta.items()))
         connection.commit()
         connection.close()
+
+
+def _describe_bad(rows) -> str:
+    return "; ".join(f"episode {file_path!r} id {episode_id} step {step}: {reason}"
+                     for file_path, episode_id, step, reason in rows)
 
 
 def default_cache_dir(json_path: str) -> str:
@@ -236,15 +279,18 @@ def cache_path_for(json_path: str, cache_dir: str | None = None) -> str:
 class Coverage:
     """Episodes with at least one step of reasoning, those steps, and all episode records.
 
-    `str(Coverage(3, 11, 4))` is "3 episodes (of 4 in the file), 11 steps with reasoning".
+    `str(Coverage(3, 11, 4))` is "3 episodes (of 4 in the file), 11 steps with reasoning";
+    `str(Coverage(3, 11, 3, 2))` is "3 episodes, 11 steps with reasoning, 2 malformed steps skipped".
     """
     num_episodes: int
     num_steps: int
     num_records: int = 0
+    num_bad_steps: int = 0
 
     def __str__(self) -> str:
         of = f" (of {self.num_records:,} in the file)" if self.num_records != self.num_episodes else ""
-        return f"{self.num_episodes:,} episodes{of}, {self.num_steps:,} steps with reasoning"
+        bad = f", {self.num_bad_steps:,} malformed steps skipped" if self.num_bad_steps else ""
+        return f"{self.num_episodes:,} episodes{of}, {self.num_steps:,} steps with reasoning{bad}"
 
 
 class ReasoningLookup:
@@ -271,7 +317,7 @@ class ReasoningLookup:
                 f"{cache_path}: reasoning cache format {meta.get('format_version')!r}, expected "
                 f"{CACHE_FORMAT_VERSION!r}; delete the file to rebuild it")
         self.coverage = Coverage(int(meta["num_episodes"]), int(meta["num_steps"]),
-                                 int(meta["num_records"]))
+                                 int(meta["num_records"]), int(meta.get("num_bad_steps", 0)))
         self.fingerprint = meta["fingerprint"]
 
     def episode(self, file_path: Any, episode_id: Any) -> dict | None:
@@ -289,6 +335,22 @@ class ReasoningLookup:
             if len(self._decoded) > _DECODED_EPISODES_KEPT:
                 self._decoded.popitem(last=False)
             return record
+
+    def bad_steps(self, limit: int | None = None) -> list[tuple[str, str, str, str]]:
+        """`(file_path, episode_id, step, reason)` of the steps skipped as malformed."""
+        query = "SELECT file_path, episode_id, step, reason FROM bad_steps"
+        with self._lock:
+            if limit is None:
+                return self._connection.execute(query).fetchall()
+            return self._connection.execute(query + " LIMIT ?", (int(limit),)).fetchall()
+
+    def summary(self) -> str:
+        """Coverage, plus the first malformed steps by episode and step when there are any."""
+        text = f"{self.source}: {self.coverage}"
+        if self.coverage.num_bad_steps:
+            text += " (" + _describe_bad(self.bad_steps(_BAD_STEPS_SHOWN))
+            text += ", ...)" if self.coverage.num_bad_steps > _BAD_STEPS_SHOWN else ")"
+        return text
 
     def step(self, file_path: Any, episode_id: Any, raw_step: int) -> tuple[dict | None, dict | None]:
         record = self.episode(file_path, episode_id)
@@ -323,4 +385,6 @@ def load_reasoning(json_path: str, cache_dir: str | None = None) -> ReasoningLoo
         lookup.close()
         build_cache(json_path, cache_path)
         lookup = ReasoningLookup(cache_path, source=json_path)
+    if lookup.coverage.num_bad_steps:
+        log.warning("%s", lookup.summary())
     return lookup

@@ -140,8 +140,9 @@ def build_chain(step_reasoning: Mapping[str, Any] | None, features: Mapping[str,
     empty tags (`"VISIBLE OBJECTS: "` when boxes are missing); `strict=True` leaves them out.
     `drop_tags` removes tags (reasoning dropout / the reference's EXCLUDE_TAGS).
     Differences from the reference, on purpose: content containing "@" is kept verbatim (the
-    reference splits its "@"-joined string and garbles or crashes on it), and `features=None`
-    means "no features" instead of a KeyError.
+    reference splits its "@"-joined string and garbles or crashes on it), `features=None`
+    means "no features" instead of a KeyError, and a field that is not a string is a ValueError
+    (the reference would train on `str(value)`, e.g. `MOVE: None`; strict mode leaves None out).
     """
     layout = get_layout(layout)
     dropped = _as_tags(drop_tags)
@@ -164,7 +165,14 @@ def build_chain(step_reasoning: Mapping[str, Any] | None, features: Mapping[str,
                                      "the reference would fail here too. Use strict=True to leave missing tags out.")
                 continue
             value = step_reasoning[key]
-            content = "" if strict and value is None else str(value)  # the reference writes "None"
+            if strict and value is None:
+                continue
+            if not isinstance(value, str):
+                # The reference would write str(value) ("MOVE: None", "TASK: ['a']"): never train on that.
+                raise ValueError(f"Reasoning record of step {step}: {key!r} must be a string, got "
+                                 f"{type(value).__name__} {value!r:.60}; the reasoning loader skips such steps "
+                                 "(ecot_jax.data.reasoning_schema)")
+            content = value
         if strict and not content.strip():
             continue
         pieces.append(f"{tag.value} {content}")
