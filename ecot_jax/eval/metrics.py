@@ -31,12 +31,23 @@ from ecot_jax.text.chains import ParsedChain, Tag, get_layout, parse_chain
 IOU_THRESHOLD = 0.5
 
 
+def _area(x0: float, y0: float, x1: float, y1: float) -> float:
+    return max(0.0, x1 - x0) * max(0.0, y1 - y0)
+
+
 def box_iou(a: Sequence[float], b: Sequence[float]) -> float:
-    """IoU of two `[x0, y0, x1, y1]` pixel boxes (0 for degenerate ones)."""
+    """IoU of two `[x0, y0, x1, y1]` pixel boxes.
+
+    A box with swapped corners (x1 < x0 or y1 < y0) has no area, as has a degenerate one: its
+    IoU is 0, never negative or above 1 (a model may write such a box; see `parse_chain`).
+
+    >>> box_iou((10, 10, 0, 0), (0, 0, 10, 10))
+    0.0
+    """
     ax0, ay0, ax1, ay1 = map(float, a)
     bx0, by0, bx1, by1 = map(float, b)
-    inter = max(0.0, min(ax1, bx1) - max(ax0, bx0)) * max(0.0, min(ay1, by1) - max(ay0, by0))
-    union = (ax1 - ax0) * (ay1 - ay0) + (bx1 - bx0) * (by1 - by0) - inter
+    inter = _area(max(ax0, bx0), max(ay0, by0), min(ax1, bx1), min(ay1, by1))
+    union = _area(ax0, ay0, ax1, ay1) + _area(bx0, by0, bx1, by1) - inter
     return inter / union if union > 0 else 0.0
 
 

@@ -86,11 +86,7 @@ def evaluate(settings: EvalSettings) -> dict:
             numbers = accumulator.add(frame, generation, true_ids)
             frame_metrics.append(numbers)
             if index < settings.gif_episodes:
-                footer = (f"action acc {numbers['action_token_accuracy']:.2f}  tokens {generation.num_tokens}  "
-                          f"true move: {_true_move(frame.chain)}")
-                panels.append(render_frame(frame.image, generation.parsed, frame.objects, frame.gripper,
-                                           generation.chain_text, true_chain=frame.chain, title=f"{frame.instruction}  (step {frame.raw_step})",
-                                           footer=footer))
+                panels.append(frame_panel(frame, generation, numbers))
         if panels:
             gif = save_gif(panels, out_dir / f"episode_{index:03d}.gif")
             images.append(gif.name)
@@ -113,6 +109,14 @@ def evaluate(settings: EvalSettings) -> dict:
     with open(out_dir / "report.json", "w") as f:
         json.dump(report, f, indent=1)
     return report
+
+
+def frame_panel(frame, generation, numbers: dict):
+    """The picture of one evaluated frame: `EvalFrame`, its `Generation`, its `EvalAccumulator.add` numbers."""
+    footer = (f"action acc {numbers['action_token_accuracy']:.2f}  tokens {generation.num_tokens}  "
+              f"true move: {_true_move(frame.chain)}")
+    return render_frame(frame.image, generation.parsed, frame.objects, frame.gripper, generation.chain_text,
+                        true_chain=frame.chain, title=f"{frame.instruction}  (step {frame.raw_step})", footer=footer)
 
 
 def _true_move(chain: str) -> str:

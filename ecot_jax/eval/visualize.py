@@ -31,11 +31,22 @@ def _font(size: int) -> ImageFont.ImageFont:
         return ImageFont.load_default()
 
 
+def _on_canvas(values, size: tuple[int, int], scale: float) -> list[float]:
+    """Scaled coordinates clipped to just outside the canvas: a model's box may lie anywhere
+    (`parse_chain` bounds it to +-COORDINATE_LIMIT), and only the visible part is drawn."""
+    width, height = size
+    limits = [width, height] * (len(values) // 2)
+    return [min(max(float(v) * scale, -8.0), limit + 8.0) for v, limit in zip(values, limits)]
+
+
 def _boxes(draw: ImageDraw.ImageDraw, objects, color, scale: float, font, label_below: bool) -> None:
     for name, box in objects or []:
         if len(box) != 4:
             continue
-        x0, y0, x1, y1 = (float(v) * scale for v in box)
+        x0, y0, x1, y1 = _on_canvas(box, draw.im.size, scale)
+        # PIL needs x0 <= x1 and y0 <= y1; a generated box may have its corners swapped.
+        x0, x1 = sorted((x0, x1))
+        y0, y1 = sorted((y0, y1))
         draw.rectangle([x0, y0, x1, y1], outline=color, width=2)
         position = (x0 + 2, y1 + 1 if label_below else y0 - 14)
         label = str(name)[:24]
@@ -44,7 +55,7 @@ def _boxes(draw: ImageDraw.ImageDraw, objects, color, scale: float, font, label_
 
 
 def _points(draw: ImageDraw.ImageDraw, points, color, scale: float, cross: bool) -> None:
-    points = [(float(p[0]) * scale, float(p[1]) * scale) for p in points or [] if len(p) >= 2]
+    points = [tuple(_on_canvas(p[:2], draw.im.size, scale)) for p in points or [] if len(p) >= 2]
     if len(points) > 1:
         draw.line(points, fill=color, width=1)
     for i, (x, y) in enumerate(points):

@@ -123,13 +123,6 @@ class ChainGenerator:
             raise ValueError(f"chain_layout 'none' (action-only checkpoint) cannot force reasoning prefixes, got {list(prefixes)}")
         return self.batcher.inference_prompts(list(instructions), list(prefixes))
 
-    def _decode_answer(self, prefix_ids: list[int], generated: list[int]) -> str:
-        # Decode prefix + generation together (tokenizers treat a leading "▁" specially) and keep
-        # the part after the prefix's own decoding.
-        head = self.tokenizer.decode(prefix_ids, skip_special_tokens=False)
-        both = self.tokenizer.decode(prefix_ids + generated, skip_special_tokens=False)
-        return both[len(head):] if both.startswith(head) else both
-
     def generate(self, images: np.ndarray, instructions: Sequence[str], prefixes: Sequence[str], *,
                  rng=None, max_new_tokens: int | None = None) -> list[Generation]:
         """`images: uint8[B, H, W, 3]`, one instruction and one forced answer prefix per row."""
@@ -143,21 +136,43 @@ class ChainGenerator:
         self.last_sample = out
         results = []
         for row, (prompt, prefix) in enumerate(zip(prompts, prefixes)):
-            generated = out.row(row)
-            finished = bool(out.finished[row])
             prefix_ids = prompt[len(bare[row]):] if self.reasoning else []
-            body = generated[:-1] if finished else generated  # without EOS
-            text = prefix + self._decode_answer(prefix_ids, body) if self.reasoning else ""
-            action_ids, valid, problems = split_action(generated, self.sampler.eos_id, finished,
-                                                       self.action_tokenizer, self.eos_in_action)
-            parsed = parse_chain(text, self.chain_layout) if self.reasoning else ParsedChain()
-            results.append(Generation(
-                forced_prefix=prefix, text=text, chain_text=chain_before_action(text), parsed=parsed,
-                generated_ids=np.asarray(generated, np.int32), action_ids=action_ids,
-                normalized_action=self.action_tokenizer.decode(action_ids), action_valid=valid,
-                finished=finished, problems=tuple(problems + (parsed.problems if self.reasoning else [])),
-            ))
+            results.append(self.decode_generation(prefix, prefix_ids, out.row(row), bool(out.finished[row])))
         return results
+
+    def decode_generation(self, prefix: str, prefix_ids: Sequence[int], generated: Sequence[int],
+                          finished: bool) -> Generation:
+        return decode_generation(self.tokenizer, self.action_tokenizer, chain_layout=self.chain_layout,
+                                 eos_id=self.sampler.eos_id, prefix=prefix, prefix_ids=prefix_ids,
+                                 generated=generated, finished=finished, eos_in_action=self.eos_in_action)
+
+
+def decode_generation(tokenizer, action_tokenizer: ActionTokenizer, *, chain_layout: str, eos_id: int, prefix: str,
+                      prefix_ids: Sequence[int], generated: Sequence[int], finished: bool,
+                      eos_in_action: bool = False) -> Generation:
+    """One row's generated ids -> its `Generation`. The ids are untrusted (any ids, in any order,
+    out-of-vocabulary ones included): the text, parse and action come back with `problems`,
+    never an exception."""
+    reasoning = chain_layout != "none"
+    generated = [int(i) for i in generated]
+    body = generated[:-1] if finished else generated  # without EOS
+    text = prefix + _decode_answer(tokenizer, list(prefix_ids), body) if reasoning else ""
+    action_ids, valid, problems = split_action(generated, eos_id, finished, action_tokenizer, eos_in_action)
+    parsed = parse_chain(text, chain_layout) if reasoning else ParsedChain()
+    return Generation(
+        forced_prefix=prefix, text=text, chain_text=chain_before_action(text), parsed=parsed,
+        generated_ids=np.asarray(generated, np.int32), action_ids=action_ids,
+        normalized_action=action_tokenizer.decode(action_ids), action_valid=valid,
+        finished=finished, problems=tuple(problems + (parsed.problems if reasoning else [])),
+    )
+
+
+def _decode_answer(tokenizer, prefix_ids: list[int], generated: list[int]) -> str:
+    # Decode prefix + generation together (tokenizers treat a leading "▁" specially) and keep
+    # the part after the prefix's own decoding.
+    head = tokenizer.decode(prefix_ids, skip_special_tokens=False)
+    both = tokenizer.decode(prefix_ids + generated, skip_special_tokens=False)
+    return both[len(head):] if both.startswith(head) else both
 
 
 def chain_before_action(text: str) -> str:

@@ -216,7 +216,12 @@ def tag_spans(text: str) -> list[tuple[Tag, int, int]]:
 
 @dataclasses.dataclass
 class ParsedChain:
-    """What `parse_chain` could read; fields are None when their tag is absent."""
+    """What `parse_chain` could read; fields are None when their tag is absent.
+
+    Safe to consume whatever the model wrote: text fields are `str`; every object is
+    `(str, (x0, y0, x1, y1))` and every gripper point `(x, y)` of finite numbers within
+    +-COORDINATE_LIMIT (corners may still be swapped: drawing and IoU code order them).
+    """
     task: str | None = None
     plan: str | None = None
     subtask_reason: str | None = None
@@ -237,11 +242,22 @@ class ParsedChain:
         return {name: getattr(self, name) for name in names}
 
 
-def _number(text: str):
-    return float(text) if any(c in text for c in ".eE") else int(text)
+# Generated numbers are untrusted: coordinates beyond this (pixels of a 256x256 frame, with a
+# wide margin) are nonsense a model wrote, never a box, and would overflow floats and drawings.
+COORDINATE_LIMIT = 1e5
+_MAX_DIGITS = 24  # int() of a 5000-digit string raises; no coordinate needs more than this
+
+
+def _number(text: str) -> int | float | None:
+    """The value of one matched number, or None when it is not a finite coordinate."""
+    if len(text) > _MAX_DIGITS:
+        return None
+    value = float(text) if any(c in text for c in ".eE") else int(text)
+    return value if abs(value) <= COORDINATE_LIMIT else None  # False for inf and nan too
 
 
 def _parse_numbers(text: str) -> list | None:
+    """Numbers of a `"1, 2, 3"` list; None when it is not one (then nothing is reported)."""
     parts = text.split(", ") if text else []
     if not all(_NUMBER_RE.fullmatch(p) for p in parts):
         return None
@@ -256,7 +272,11 @@ def _parse_objects(content: str, problems: list[str]) -> list[tuple[str, tuple]]
         if m is None or numbers is None or len(numbers) != 4:
             problems.append(f"VISIBLE OBJECTS: cannot read an object from {content[pos:pos + 60]!r}")
             break
-        objects.append((m.group("name"), tuple(numbers)))
+        if None in numbers:
+            problems.append(f"VISIBLE OBJECTS: coordinates beyond +-{COORDINATE_LIMIT:g} in "
+                            f"{m.group(0)[:60]!r}; object ignored")
+        else:
+            objects.append((m.group("name"), tuple(numbers)))
         pos = m.end()
         if pos < len(content):
             if not content.startswith(", ", pos):
@@ -270,6 +290,9 @@ def _parse_gripper(content: str, problems: list[str]) -> list[tuple] | None:
     numbers = _parse_numbers(content[1:-1]) if content.startswith("[") and content.endswith("]") else None
     if numbers is None:
         problems.append(f"GRIPPER POSITION: not a list of numbers: {content[:60]!r}")
+        return None
+    if None in numbers:
+        problems.append(f"GRIPPER POSITION: coordinates beyond +-{COORDINATE_LIMIT:g}: {content[:60]!r}")
         return None
     if len(numbers) % 2:
         problems.append(f"GRIPPER POSITION: odd number of coordinates ({len(numbers)}); last one ignored")
