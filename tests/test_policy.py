@@ -219,3 +219,21 @@ def test_imported_hf_checkpoints_openvla_action_only_and_ecot(tmp_path, layout):
     else:
         assert "ASSISTANT:" in policy.generator.tokenizer.decode(prompt) and out.chain_text.startswith("TASK:")
         assert out.timings["tokens"] == 12  # a random model never stops: the budget ends the row
+
+
+def test_bad_and_too_long_instructions_are_clear_errors_before_any_state_changes(demo, make_policy):
+    policy = make_policy(reuse=Freeze(5))
+    image = np.zeros((64, 64, 3), np.uint8)
+    for bad, message in ((None, "instruction must be a string.*NoneType"), (["pick"], "must be a string.*list"),
+                         ("", "instruction is empty"), ("   ", "instruction is empty")):
+        with pytest.raises(ValueError, match=message):
+            policy.step(image, bad)
+    generator = policy.generator
+    room = generator.context_tokens - generator.sampler.num_patches - generator.sampler.max_new_tokens
+    too_long = "pick up the red cup " * room
+    with pytest.raises(ValueError, match=r"passes the model's 2048-token context.*Shorten it \(prompts of up to "
+                                         rf"{room} tokens fit\)"):
+        policy.step(image, too_long)
+    assert policy.step_index == 0 and policy.last_output is None
+    with pytest.raises(ValueError, match="context"):  # the batch path (eval, server) checks too
+        generator.generate(image[None], [too_long], ["TASK:"])

@@ -27,6 +27,26 @@ from ecot_jax.text.batches import TokenBatcher
 from ecot_jax.text.chains import ParsedChain, Tag, parse_chain, tag_spans
 
 ACTION_DIM = 7
+# Prismatic / OpenVLA's Llama context (`model_max_length` of their tokenizer): used when the
+# tokenizer states none.
+DEFAULT_CONTEXT_TOKENS = 2048
+
+
+def check_instruction(instruction) -> str:
+    """A robot instruction must be non-empty text; anything else is the caller's error.
+
+    >>> check_instruction(5)
+    Traceback (most recent call last):
+    ...
+    ValueError: instruction must be a string (the task in words), got int 5
+    """
+    if not isinstance(instruction, str):
+        raise ValueError(f"instruction must be a string (the task in words), got "
+                         f"{type(instruction).__name__} {instruction!r:.60}")
+    if not instruction.strip():
+        raise ValueError(f"instruction is empty ({instruction!r}); pass the task in words, "
+                         "e.g. 'put the carrot on the plate'")
+    return instruction
 
 
 def prepare_image(image: np.ndarray, size: int) -> np.ndarray:
@@ -118,6 +138,31 @@ class ChainGenerator:
         """The prefix that starts a fresh answer: `TASK:` with reasoning, nothing without."""
         return Tag.TASK.value if self.reasoning else ""
 
+    @property
+    def context_tokens(self) -> int:
+        """The model's context: the tokenizer's `model_max_length`, else DEFAULT_CONTEXT_TOKENS."""
+        limit = getattr(self.tokenizer, "model_max_length", None)
+        return int(limit) if isinstance(limit, int) and 0 < limit < 1 << 24 else DEFAULT_CONTEXT_TOKENS
+
+    def checked_prompt_ids(self, instructions: Sequence[str], prefixes: Sequence[str],
+                           max_new_tokens: int | None = None) -> list[list[int]]:
+        """`prompt_ids`, after refusing (ValueError) an instruction that is not text or is empty,
+        and a prompt that leaves no room in the context for the image patches and the token
+        budget: a model is never run past its context."""
+        for instruction in instructions:
+            check_instruction(instruction)
+        prompts = self.prompt_ids(instructions, prefixes)
+        budget = self.sampler.max_new_tokens if max_new_tokens is None else int(max_new_tokens)
+        room = self.context_tokens - int(self.sampler.num_patches) - budget
+        for instruction, prompt in zip(instructions, prompts):
+            if len(prompt) > room:
+                raise ValueError(
+                    f"instruction {instruction[:60]!r}{'...' if len(instruction) > 60 else ''} makes a "
+                    f"{len(prompt)}-token prompt; with {self.sampler.num_patches} image patches and "
+                    f"{budget} new tokens that passes the model's {self.context_tokens}-token context. "
+                    f"Shorten it (prompts of up to {max(room, 0)} tokens fit) or lower max_new_tokens")
+        return prompts
+
     def prompt_ids(self, instructions: Sequence[str], prefixes: Sequence[str]) -> list[list[int]]:
         if not self.reasoning and any(prefixes):
             raise ValueError(f"chain_layout 'none' (action-only checkpoint) cannot force reasoning prefixes, got {list(prefixes)}")
@@ -129,8 +174,8 @@ class ChainGenerator:
         if not len(images) == len(instructions) == len(prefixes):
             raise ValueError(f"generate: {len(images)} images, {len(instructions)} instructions and "
                              f"{len(prefixes)} prefixes; they must match")
+        prompts = self.checked_prompt_ids(instructions, prefixes, max_new_tokens)
         images = np.stack([prepare_image(im, self.image_size) for im in images])
-        prompts = self.prompt_ids(instructions, prefixes)
         bare = self.prompt_ids(instructions, [""] * len(instructions)) if self.reasoning else prompts
         out = self.sampler(prompts, images, rng=rng, max_new_tokens=max_new_tokens)
         self.last_sample = out

@@ -172,6 +172,8 @@ class ECoTPolicy:
     def step(self, image: np.ndarray, instruction: str, *, rng: jax.Array | None = None) -> PolicyOutput:
         """One control step: `image: uint8[H, W, 3]` (resized to the model's size if needed)."""
         start = time.perf_counter()
+        # Before any state changes: a bad or too-long instruction is the caller's ValueError.
+        self.generator.checked_prompt_ids([instruction], [self.generator.full_prefix])
         prefix, source = self._choose_prefix(image, instruction)
         if rng is None:
             rng = jax.random.fold_in(jax.random.key(0), self.step_index)
