@@ -384,3 +384,54 @@ def test_report_prints_shares_tokens_chains_and_speed(world):
     assert "stream    robot  75.00% (target 75.00%)   vision-language  25.00% (target 25.00%)" in text
     assert "bridge_ecot" in text and "(target 50.00%)" in text
     assert "tokens    robot: mean" in text and "chains    " in text and "samples/s" in text
+
+
+def test_two_entries_with_their_own_reasoning_files_through_the_real_loader(world, world_batcher, monkeypatch):
+    """A mixture of Bridge-ECoT (the default `data.reasoning_json`) and a relabelled copy of the
+    same build with its own reasoning JSON (relative to the data root): each entry's frames get
+    the chains of its own file."""
+    with open(f"{world}/embodied_features_bridge.json") as f:
+        released = json.load(f)
+    for episodes in released.values():
+        for record in episodes.values():
+            for step in record["reasoning"].values():
+                step["task"] = "relabelled " + step["task"]
+    with open(f"{world}/mine_reasoning.json", "w") as f:
+        json.dump(released, f)
+    mixture = mixtures.Mixture("two_reasoning_files", (
+        mixtures.MixtureEntry("bridge_ecot", "bridge_orig", 1.0, reasoning=True),
+        mixtures.MixtureEntry("bridge_relabelled", "bridge_orig", 1.0, reasoning_json="mine_reasoning.json")))
+    monkeypatch.setitem(mixtures.MIXTURES, mixture.name, mixture)
+    config = world_config(world, mixture=mixture.name, pinned_shares={}, robot_fraction=1.0, vlm_json="")
+    loader = loader_lib.make_loader(config, world_batcher, loader_lib.batch_mesh(), seed=0)
+    batches = loader.host_batches()
+    tasks = {0: [], 1: []}
+    for _ in range(1):
+        batch = next(batches)
+        for row, dataset_id in enumerate(batch["dataset_id"]):
+            answer = decoded_answer(world_batcher.tokenizer, batch, row)
+            tasks[int(dataset_id)].append(answer.split(" PLAN:")[0])
+    loader.close()
+    assert tasks[0] and tasks[1]
+    assert all(task.startswith("TASK: ") and "relabelled" not in task for task in tasks[0])
+    assert all(task.startswith("TASK: relabelled ") for task in tasks[1])
+    assert loader.counters.chains_present == loader.counters.reasoning_rows == 16
+
+
+def test_a_reasoning_entry_without_any_file_is_a_clear_error(world, world_batcher, monkeypatch):
+    mixture = mixtures.Mixture("no_file", (mixtures.MixtureEntry("bridge_ecot", "bridge_orig", 1.0, reasoning=True),))
+    monkeypatch.setitem(mixtures.MIXTURES, mixture.name, mixture)
+    config = world_config(world, mixture=mixture.name, pinned_shares={}, robot_fraction=1.0, vlm_json="",
+                          reasoning_json="")
+    with pytest.raises(ValueError, match="'bridge_ecot' carries reasoning.*config.data.reasoning_json is empty"):
+        loader_lib.make_loader(config, world_batcher, loader_lib.batch_mesh(), seed=0)
+
+
+def test_importing_the_mixture_registry_does_not_import_tensorflow():
+    import subprocess
+    import sys
+
+    code = ("import sys; import ecot_jax.data.registry as r; r.get_mixture('bridge_ecot'); "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('tensorflow', 'jax')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

@@ -25,7 +25,7 @@ import dataclasses
 import os
 import queue
 import threading
-from typing import Iterator
+from typing import Iterator, Mapping
 
 import jax
 import numpy as np
@@ -69,14 +69,20 @@ class HostBatcher:
     """Numpy robot frames + VLM rows -> one host's section-3 batch (numpy)."""
 
     def __init__(self, data_config, batcher, mixture: mixtures.Mixture,
-                 reasoning: ReasoningLookup | None, vlm: VLMSource | None, seed: int):
+                 reasoning: ReasoningLookup | Mapping[str, ReasoningLookup] | None, vlm: VLMSource | None,
+                 seed: int):
+        """`reasoning`: one lookup for every reasoning entry, or one per entry name."""
         from ecot_jax.text import chains  # the text layer; imported late so data/ stays light
 
         self._chains = chains
         self.config = data_config
         self.batcher = batcher
         self.mixture = mixture
-        self.reasoning = reasoning
+        if isinstance(reasoning, Mapping):
+            self.reasoning_by_entry = dict(reasoning)
+        else:
+            self.reasoning_by_entry = {entry.name: reasoning for entry in mixture.entries
+                                       if entry.reasoning and reasoning is not None}
         self.vlm = vlm
         self.seed = seed
         self.counters = LoaderCounters()
@@ -95,10 +101,11 @@ class HostBatcher:
 
     def chain_for(self, frame: dict, dataset_id: int, example_key: tuple) -> str:
         entry = self.mixture.entries[dataset_id]
-        if not entry.reasoning or self.reasoning is None:
+        lookup = self.reasoning_by_entry.get(entry.name) if entry.reasoning else None
+        if lookup is None:
             return ""
         step = int(frame["raw_step"] if self.join_key == "raw_step" else frame["timestep"])
-        step_reasoning, features = self.reasoning.step(frame["file_path"], frame["episode_id"], step)
+        step_reasoning, features = lookup.step(frame["file_path"], frame["episode_id"], step)
         if step_reasoning is None:
             return ""
         drop = self._chains.sample_dropped_tags(self.dropout, self.seed, example_key, self.layout)
@@ -132,7 +139,7 @@ class HostBatcher:
         counters = self.counters
         counters.robot_rows += rows
         counters.chains_present += sum(bool(chain) for chain in chains)
-        counters.reasoning_rows += sum(self.mixture.entries[i].reasoning for i in dataset_ids)
+        counters.reasoning_rows += sum(self.mixture.names[i] in self.reasoning_by_entry for i in dataset_ids)
         counters.truncations += int(tokens.num_truncated_chains)
         counters.dropped += int(tokens.num_dropped)
         counters.frames_per_dataset.update(self.mixture.names[i] for i in dataset_ids)
@@ -291,6 +298,30 @@ def _reasoning_lookup(json_path: str, directory: str) -> ReasoningLookup:
     return _SOURCES[key]
 
 
+def entry_reasoning_json(entry: mixtures.MixtureEntry, data_config) -> str:
+    """The reasoning JSON of one reasoning entry: its own file (relative paths under
+    `config.data.root`), else `config.data.reasoning_json` (the Bridge-ECoT default)."""
+    if entry.reasoning_json:
+        path = os.path.expanduser(entry.reasoning_json)
+        return path if os.path.isabs(path) else os.path.join(data_config.root, path)
+    if not data_config.get("reasoning_json", ""):
+        raise ValueError(f"mixture entry {entry.name!r} carries reasoning but names no file, and "
+                         "config.data.reasoning_json is empty: set it (or the entry's reasoning_json)")
+    return data_config.reasoning_json
+
+
+def reasoning_lookups(mixture: mixtures.Mixture, data_config) -> dict[str, ReasoningLookup]:
+    """`{entry name: lookup}` of every reasoning entry; entries sharing a file share its lookup."""
+    lookups = {}
+    for entry in mixture.entries:
+        if entry.reasoning:
+            lookups[entry.name] = _reasoning_lookup(entry_reasoning_json(entry, data_config), cache_dir(data_config))
+    for lookup in {id(lookup): lookup for lookup in lookups.values()}.values():
+        users = [name for name, other in lookups.items() if other is lookup]
+        print(f"reasoning for {', '.join(users)}: {lookup.summary()}", flush=True)
+    return lookups
+
+
 def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = True) -> Loader:
     """Builds the whole pipeline of `config.data` (docs/interfaces.md section 4)."""
     mixture = mixtures.get_mixture(data_config.mixture)
@@ -326,10 +357,7 @@ def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = Tr
                                     num_shards=jax.process_count(), num_parallel_calls=vlm_threads)
         vlm_ds = vlm_ds.batch(vlm_rows, drop_remainder=True)
 
-    reasoning = None
-    if any(entry.reasoning for entry in mixture.entries) and robot_rows:
-        reasoning = _reasoning_lookup(data_config.reasoning_json, cache_dir(data_config))
-        print(f"reasoning {reasoning.summary()}", flush=True)
+    reasoning = reasoning_lookups(mixture, data_config) if robot_rows else {}
 
     # Checks chain_layout / reasoning_join now, before the robot pipeline is built.
     host_batcher = HostBatcher(data_config, batcher, mixture, reasoning, vlm_source, seed)
