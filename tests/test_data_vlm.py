@@ -121,3 +121,23 @@ def test_train_stream_is_sharded_repeated_and_deterministic(tmp_path, image_root
     assert take(0, 0) == take(0, 0)
     assert take(0, 0) != take(1, 0)
     assert set(take(0, 0)) == {0, 2, 4, 6, 8} and set(take(0, 1)) == {1, 3, 5, 7, 9}
+
+
+def test_a_corrupt_image_skips_its_row_names_the_file_and_too_many_fail(tmp_path, image_root):
+    """One undecodable image must not kill a run with TensorFlow's `Unknown image file format`."""
+    (image_root / "coco" / "broken.jpg").write_bytes(b"<html>not an image</html>")
+    good_bytes = (image_root / "coco" / "a.jpg").read_bytes()
+    (image_root / "coco" / "truncated.jpg").write_bytes(good_bytes[:len(good_bytes) // 3])
+    rows = [good_row("a", "coco/a.jpg"), good_row("x", "coco/broken.jpg"), good_row("t"),
+            good_row("y", "coco/truncated.jpg"), good_row("b", "coco/b.png")]
+    source = load_llava(write(tmp_path, rows), str(image_root))
+    elements = list(source.dataset(seed=0, train=False, image_size=32).as_numpy_iterator())
+    assert [int(e["index"]) for e in elements] == [0, 2, 4]
+    assert sorted(source.bad_images) == [str(image_root / "coco" / "broken.jpg"),
+                                         str(image_root / "coco" / "truncated.jpg")]
+    assert "Unknown image file format" in source.bad_images[str(image_root / "coco" / "broken.jpg")]
+    source.check_bad_images()  # 2 bad files is within the allowance
+    for i in range(20):
+        source.record_bad_image(f"/images/bad_{i}.jpg", "Unknown image file format")
+    with pytest.raises(ValueError, match=r"22 image files under .* cannot be decoded \(more than 16 of 4 image rows\)"):
+        source.check_bad_images()

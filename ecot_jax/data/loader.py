@@ -52,6 +52,7 @@ class LoaderCounters:
     truncations: int = 0             # chains the batcher had to cut to fit max_tokens
     vlm_truncations: int = 0         # conversations cut at max_tokens
     dropped: int = 0                 # rows the batcher could not fit at all
+    vlm_bad_images: int = 0          # vision-language rows skipped: their image cannot be decoded
     batches: int = 0
 
 
@@ -147,10 +148,12 @@ class HostBatcher:
                      dataset_ids)
 
     def _vlm_part(self, vlm: dict) -> dict[str, np.ndarray]:
+        self.vlm.check_bad_images()  # corrupt image files were skipped; too many is an error
         examples = [self.vlm.examples[int(index)] for index in vlm["index"]]
         tokens = self.batcher.vlm([list(example.turns) for example in examples])
         rows = len(examples)
         self.counters.vlm_rows += rows
+        self.counters.vlm_bad_images = len(self.vlm.bad_images)
         self.counters.vlm_truncations += int(tokens.num_truncated_conversations)
         self.counters.dropped += int(tokens.num_dropped)
         actions = np.zeros((rows, self._action_horizon(), 7), np.float32)

@@ -16,6 +16,12 @@ Bad rows (missing image file, malformed turns, empty answers, roles not alternat
 starting with human and ending with gpt) are counted, skipped and summarised with their ids; only
 a file whose rows are all bad is an error. A human turn that is only `<image>` is kept (an
 image-only prompt, as in Prismatic's FinetuneDataset).
+
+An image file that cannot be decoded (corrupt, truncated, not an image) is only found when the
+stream reads it: that row is skipped, the file and TensorFlow's reason are recorded in
+`source.bad_images` and logged, and `source.check_bad_images()` (called by the loader after every
+batch) raises once more than `MAX_BAD_IMAGE_SHARE` of the image rows (at least
+`MIN_BAD_IMAGES_ALLOWED` files) turned out bad.
 """
 
 from __future__ import annotations
@@ -23,13 +29,19 @@ from __future__ import annotations
 import collections
 import dataclasses
 import json
+import logging
 import os
+import threading
 
 import numpy as np
 import tensorflow as tf
 
 IMAGE_SIZE = 224
 _IDS_SHOWN = 5
+MAX_BAD_IMAGE_SHARE = 0.01
+MIN_BAD_IMAGES_ALLOWED = 16
+
+log = logging.getLogger(__name__)
 ROLES = ("human", "gpt")
 
 
@@ -47,6 +59,28 @@ class VLMSource:
     examples: list[VLMExample]
     bad_rows: dict[str, list[str]]            # reason -> row ids
     num_rows: int
+    # Image files that failed to decode while streaming: path -> TensorFlow's reason.
+    bad_images: dict[str, str] = dataclasses.field(default_factory=dict)
+    _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock, repr=False, compare=False)
+
+    def record_bad_image(self, path: str, reason: str) -> None:
+        with self._lock:
+            if path in self.bad_images:
+                return
+            self.bad_images[path] = reason
+        log.warning("%s: skipping the row of image %s, which cannot be decoded: %s", self.json_path, path, reason)
+
+    def check_bad_images(self) -> None:
+        """Raises when too many image files were corrupt for skipping them to be harmless."""
+        with self._lock:
+            bad = dict(self.bad_images)
+        image_rows = sum(example.image_path is not None for example in self.examples)
+        allowed = max(MIN_BAD_IMAGES_ALLOWED, int(MAX_BAD_IMAGE_SHARE * image_rows))
+        if len(bad) > allowed:
+            shown = "; ".join(f"{path}: {reason}" for path, reason in list(bad.items())[:_IDS_SHOWN])
+            raise ValueError(
+                f"{self.json_path}: {len(bad)} image files under {self.image_root!r} cannot be decoded (more than "
+                f"{allowed} of {image_rows} image rows), e.g. {shown}. Re-download or re-extract the images.")
 
     def summary(self) -> str:
         skipped = sum(len(ids) for ids in self.bad_rows.values())
@@ -79,16 +113,30 @@ class VLMSource:
             local_rows = len(range(shard_index, len(paths), num_shards))
             indices = indices.repeat().shuffle(min(local_rows, 100_000), seed=seed)
 
+        def read_checked(path):
+            """TensorFlow's own decode, eagerly, so a file that fails it is named and skipped."""
+            try:
+                return _read_image(path, image_size), True
+            except tf.errors.OpError as error:  # decode / read errors of this one file
+                self.record_bad_image(path.numpy().decode("utf-8", "replace"), error.message)
+                return tf.zeros([image_size, image_size, 3], tf.uint8), False
+
+        def read(path):
+            image, ok = tf.py_function(read_checked, [path], (tf.uint8, tf.bool))
+            return tf.ensure_shape(image, [image_size, image_size, 3]), tf.ensure_shape(ok, [])
+
         def load(index, path):
             has_image = tf.strings.length(path) > 0
-            image = tf.cond(
+            image, ok = tf.cond(
                 has_image,
-                lambda: _read_image(path, image_size),
-                lambda: tf.zeros([image_size, image_size, 3], tf.uint8),
+                lambda: read(path),
+                lambda: (tf.zeros([image_size, image_size, 3], tf.uint8), tf.constant(True)),
             )
-            return {"index": index, "image": image, "has_image": has_image}
+            return {"index": index, "image": image, "has_image": has_image, "ok": ok}
 
-        return indices.map(load, num_parallel_calls=num_parallel_calls, deterministic=True)
+        loaded = indices.map(load, num_parallel_calls=num_parallel_calls, deterministic=True)
+        return loaded.filter(lambda element: element["ok"]).map(
+            lambda element: {key: value for key, value in element.items() if key != "ok"})
 
 
 def _read_image(path: tf.Tensor, image_size: int) -> tf.Tensor:
