@@ -381,3 +381,41 @@ def test_augmentation_is_seeded_and_follows_the_reference_parameters():
     grey = tf.fill((8, 8, 3), tf.constant(128, tf.uint8))
     bright = T.augment_image(grey, seed, crop_area=1.0, contrast=(1, 1), saturation=(1, 1), hue=0).numpy().astype(int)
     assert len(np.unique(bright)) == 1 and abs(int(bright[0, 0, 0]) - 128) <= 0.2 * 255 + 1
+
+
+def _truncate_a_shard(build_dir) -> str:
+    import glob
+
+    path = sorted(glob.glob(os.path.join(str(build_dir), "*.tfrecord*")))[0]
+    with open(path, "r+b") as f:
+        f.truncate(os.path.getsize(path) // 2)
+    return path
+
+
+def test_a_truncated_record_file_is_named_in_statistics_and_in_the_stream(tmp_path):
+    """TensorFlow's DataLossError names no file; ours names the truncated shard."""
+    from ecot_jax.data.rlds import CorruptDatasetError, naming_corrupt_files
+
+    rf.write_fixture("bridge_orig", str(tmp_path))
+    builder = open_builder("bridge_orig", str(tmp_path))
+    _, stats = _trajectories("bridge_orig", tmp_path, train=True)  # statistics cached while intact
+    path = _truncate_a_shard(builder.data_dir)
+    with pytest.raises(CorruptDatasetError, match=rf"{path} \(bridge_orig: truncated record at \d+.*Re-download"):
+        _trajectories("bridge_orig", tmp_path, train=True, statistics_dir=str(tmp_path / "fresh"))
+    dataset, _ = make_trajectory_dataset("bridge_orig", str(tmp_path), train=True, statistics=stats, shuffle_files=False)
+    with pytest.raises(CorruptDatasetError, match=path):
+        with naming_corrupt_files([builder]):
+            list(dataset.as_numpy_iterator())
+
+
+def test_nan_states_or_actions_name_dataset_and_episode_and_cache_nothing(tmp_path):
+    episodes = rf.make_episodes("bridge_orig", seed=0)
+    episodes[1]["steps"][2]["observation"]["state"] = np.full(7, np.nan, np.float32)
+    rf.write_fixture("bridge_orig", str(tmp_path), episodes=episodes)
+    with pytest.raises(statistics_lib.NonFiniteDataError) as caught:
+        _trajectories("bridge_orig", tmp_path, train=True)
+    message = str(caught.value)
+    assert message.startswith("statistics of bridge_orig: 1 episode(s) hold NaN or infinite actions/states")
+    # bridge_orig drops raw step 0 (raw step 2 is step 1) and relabels actions from the states.
+    assert "episode '/raw/bridge_orig/episode_1.npy' id 101 (action step 0, proprio step 1)" in message
+    assert not (tmp_path / "stats").exists() or not os.listdir(tmp_path / "stats")

@@ -393,9 +393,22 @@ def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = Tr
                 yield None
         yield from dataset.prefetch(PREFETCH_BATCHES).with_options(options).as_numpy_iterator()
 
+    def robot_batches() -> Iterator[dict | None]:
+        if robot_ds is None:
+            yield from numpy_batches(None, robot_options)
+        from ecot_jax.data import rlds
+
+        tfds_dir = resolve_tfds_dir(data_config.root)
+        builders = lambda: [rlds.open_builder(name, tfds_dir)  # noqa: E731  (only after a failure)
+                            for name in dict.fromkeys(entry.rlds_name for entry in mixture.entries)]
+        try:
+            yield from numpy_batches(robot_ds, robot_options)
+        except tf.errors.DataLossError:
+            with rlds.naming_corrupt_files(builders()):
+                raise
+
     def host_batches() -> Iterator[dict[str, np.ndarray]]:
-        for robot, vlm in zip(numpy_batches(robot_ds, robot_options),
-                              numpy_batches(vlm_ds, vlm_options)):
+        for robot, vlm in zip(robot_batches(), numpy_batches(vlm_ds, vlm_options)):
             yield host_batcher(robot, vlm)
 
     return Loader(host_batches(), mesh, mixture.names, statistics, host_batcher.counters, shares,

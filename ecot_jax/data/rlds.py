@@ -21,11 +21,14 @@ Example (a build under data/synthetic/tfds/bridge_orig/1.0.0/):
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import glob
 import inspect
 import json
 import os
 from functools import partial
+from typing import Iterator, Sequence
 
 import tensorflow as tf
 import tensorflow_datasets as tfds
@@ -80,6 +83,46 @@ def _dataset_fingerprint(builder: tfds.core.DatasetBuilder) -> list[str]:
         json.dumps(info.features.to_json_content(), sort_keys=True, default=str),
         json.dumps({s: info.splits[s].num_examples for s in sorted(info.splits)}),
     ]
+
+
+# --- corrupt files ---------------------------------------------------------------------------
+
+
+class CorruptDatasetError(ValueError):
+    """A TFDS build has a truncated or corrupt record file; the message names the file."""
+
+
+def corrupt_record_files(builder: tfds.core.DatasetBuilder) -> list[tuple[str, str]]:
+    """`(file, reason)` for every record file of the build that does not read to the end.
+
+    Reads every record (TFRecord CRCs are checked), so it is run only after a read failed.
+    """
+    bad = []
+    for path in sorted(glob.glob(os.path.join(builder.data_dir, "*.tfrecord*"))):
+        try:
+            tf.data.TFRecordDataset(path).reduce(0, lambda count, _: count + 1).numpy()
+        except tf.errors.DataLossError as error:
+            bad.append((path, error.message.split("}}")[-1].strip()))
+    return bad
+
+
+@contextlib.contextmanager
+def naming_corrupt_files(builders: Sequence[tfds.core.DatasetBuilder]) -> Iterator[None]:
+    """Turns TensorFlow's `DataLossError` (which names no file) into a `CorruptDatasetError`
+    naming the corrupt record files of `builders` and what to do."""
+    try:
+        yield
+    except tf.errors.DataLossError as error:
+        bad = [(builder.info.name, path, reason) for builder in builders
+               for path, reason in corrupt_record_files(builder)]
+        if bad:
+            files = "; ".join(f"{path} ({name}: {reason})" for name, path, reason in bad)
+        else:
+            files = "no record file fails on its own; in " + ", ".join(b.data_dir for b in builders)
+        raise CorruptDatasetError(
+            f"corrupt or truncated TFDS data: {files}. Re-download or rebuild that dataset (an "
+            f"interrupted copy leaves a short file). TensorFlow said: {error.message.split('}}')[-1].strip()}"
+        ) from None
 
 
 # --- restructuring ---------------------------------------------------------------------------
@@ -241,12 +284,13 @@ def dataset_statistics(
         num_parallel_reads=num_parallel_reads,
         num_parallel_calls=num_parallel_calls,
     )
-    return statistics_lib.load_or_compute_statistics(
-        trajectories,
-        key=key,
-        cache_dir=statistics_dir or builder.data_dir,
-        description=f"statistics of {spec.name}",
-    )
+    with naming_corrupt_files([builder]):
+        return statistics_lib.load_or_compute_statistics(
+            trajectories,
+            key=key,
+            cache_dir=statistics_dir or builder.data_dir,
+            description=f"statistics of {spec.name}",
+        )
 
 
 # --- the public entry point ------------------------------------------------------------------

@@ -54,22 +54,49 @@ def _summary(values: np.ndarray) -> dict:
     }
 
 
+_EPISODES_SHOWN = 5
+
+
+class NonFiniteDataError(ValueError):
+    """A dataset holds NaN / infinite actions or states; the message names dataset and episodes."""
+
+
+def _episode_name(traj: dict, index: int) -> str:
+    file_path = traj["file_path"].decode("utf-8", "replace") if traj["file_path"] else ""
+    episode_id = traj["episode_id"].decode("utf-8", "replace") if traj["episode_id"] else ""
+    if file_path or episode_id:
+        return f"episode {file_path!r} id {episode_id}"
+    return f"episode #{index} (in file order)"
+
+
 def compute_dataset_statistics(trajectories, *, description: str = "statistics") -> dict:
     """trajectories: tf.data.Dataset of restructured trajectories (`action: f32[T, A]`,
     `observation/proprio: f32[T, P]`), iterated once with a progress bar."""
     import tensorflow as tf
 
-    arrays = trajectories.map(
-        lambda traj: {"action": traj["action"], "proprio": traj["observation"]["proprio"]},
-        num_parallel_calls=tf.data.AUTOTUNE,
-    )
+    def keep(traj):
+        first = lambda key: traj[key][0] if key in traj else tf.constant("")  # noqa: E731
+        return {"action": traj["action"], "proprio": traj["observation"]["proprio"],
+                "file_path": first("file_path"), "episode_id": first("episode_id")}
+
+    arrays = trajectories.map(keep, num_parallel_calls=tf.data.AUTOTUNE)
     total = int(arrays.cardinality().numpy())
     if total == tf.data.INFINITE_CARDINALITY:
         raise ValueError(f"{description}: cannot compute statistics over an infinite (repeated) dataset")
-    actions, proprios = [], []
-    for traj in tqdm(arrays.as_numpy_iterator(), total=total if total >= 0 else None, desc=description, unit="traj"):
+    actions, proprios, non_finite = [], [], []
+    for index, traj in enumerate(tqdm(arrays.as_numpy_iterator(), total=total if total >= 0 else None,
+                                      desc=description, unit="traj")):
         actions.append(traj["action"])
         proprios.append(traj["proprio"])
+        bad = [key for key in ("action", "proprio") if not np.isfinite(traj[key]).all()]
+        if bad:
+            non_finite.append(_episode_name(traj, index) + " (" + ", ".join(
+                f"{key} step {int(np.flatnonzero(~np.isfinite(traj[key]).all(axis=-1))[0])}" for key in bad) + ")")
+    if non_finite:  # before anything is cached: statistics over NaN would poison every run
+        shown = "; ".join(non_finite[:_EPISODES_SHOWN]) + ("; ..." if len(non_finite) > _EPISODES_SHOWN else "")
+        raise NonFiniteDataError(
+            f"{description}: {len(non_finite)} episode(s) hold NaN or infinite actions/states: {shown}. "
+            "Fix or drop these episodes in the dataset (or its standardisation); nothing was cached.")
     if not actions:
         raise ValueError(f"{description}: the dataset has no trajectories; statistics need at least one transition")
     action = np.concatenate(actions).astype(np.float32)

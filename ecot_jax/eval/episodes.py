@@ -62,12 +62,9 @@ def held_out_episodes(data_root: str, statistics: dict, *, dataset: str = "bridg
     `reasoning_json` defaults to `data_root/embodied_features_bridge.json` when it exists; without
     it frames carry no ground-truth chain.
     """
-    import tensorflow as tf
-
     from ecot_jax.data.loader import resolve_tfds_dir
     from ecot_jax.data.reasoning import load_reasoning
-    from ecot_jax.data.rlds import make_trajectory_dataset
-    from ecot_jax.data.transforms import decode_image
+    from ecot_jax.data.rlds import make_trajectory_dataset, naming_corrupt_files, open_builder
 
     tfds_dir = resolve_tfds_dir(data_root)
     if reasoning_json is None:
@@ -78,6 +75,15 @@ def held_out_episodes(data_root: str, statistics: dict, *, dataset: str = "bridg
                                               shuffle_files=False, num_parallel_reads=1, num_parallel_calls=1)
     if num_episodes is not None:
         trajectories = trajectories.take(num_episodes)
+    with naming_corrupt_files([open_builder(dataset, tfds_dir)]):
+        yield from _episodes(trajectories, lookup, chain_layout, image_size, gripper_points_count)
+
+
+def _episodes(trajectories, lookup, chain_layout: str, image_size: int, gripper_points_count: int):
+    import tensorflow as tf
+
+    from ecot_jax.data.transforms import decode_image
+
     for trajectory in trajectories.as_numpy_iterator():
         file_path = trajectory["file_path"][0].decode() if len(trajectory["file_path"]) else ""
         episode_id = trajectory["episode_id"][0].decode() if len(trajectory["episode_id"]) else ""
