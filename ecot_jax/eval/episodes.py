@@ -5,10 +5,10 @@ Reads the same TFDS builds and standardisation as training (`ecot_jax.data.rlds`
 with the *checkpoint's* statistics (what the model was trained with), on the held-out split
 (`val` where the build has one; else the reference's last 5%).
 
->>> for episode in held_out_episodes("data/synthetic", stats, num_episodes=2, chain_layout="released"):
-...     frame = episode.frames[0]
-...     frame.image.shape, frame.model_image.shape, frame.chain[:5]
-((256, 256, 3), (224, 224, 3), 'TASK:')
+For a synthetic world and a checkpoint's `stats = norm_stats["bridge_orig"]`,
+`held_out_episodes("data/synthetic", stats, num_episodes=2, chain_layout="released")` yields two
+`EvalEpisode`s whose first frame has `image` uint8[256, 256, 3], `model_image` uint8[224, 224, 3]
+and a `chain` starting with "TASK:". A truncated record file is a `CorruptDatasetError` naming it.
 """
 
 from __future__ import annotations

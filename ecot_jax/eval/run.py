@@ -1,10 +1,10 @@
 """Offline evaluation of a checkpoint on held-out episodes: metrics JSON, frame images, episode GIFs.
 
-The work behind `python eval.py --checkpoint=DIR`:
-
->>> report = evaluate(EvalSettings(checkpoint="ckpt/run", data_root="data/synthetic", episodes=2, out="eval_out"))
->>> report["metrics"]["action_token_accuracy"], sorted(os.listdir("eval_out"))
-(0.41, ['episode_000.gif', 'episode_000_frame_000.png', ..., 'report.json'])
+The work behind `python eval.py --checkpoint=DIR`: with a trained checkpoint,
+`evaluate(EvalSettings(checkpoint="ckpt/run", data_root="data/synthetic", episodes=2, out="eval_out"))`
+returns the report (also written as `eval_out/report.json`) whose `metrics` hold e.g.
+`action_token_accuracy`, and writes `episode_000.gif` and `episode_000_frame_000.png` ... beside it.
+The generated text is untrusted: metrics and drawings validate it (see `frame_panel`).
 """
 
 from __future__ import annotations

@@ -1,10 +1,18 @@
 """Pictures of evaluated frames: boxes, predicted vs true gripper points, chain text beside the frame.
 
 Ground truth is green, predictions are red. Coordinates are pixels of the stored image (256x256
-`image_0` for Bridge), drawn on it scaled up by `scale`.
+`image_0` for Bridge), drawn on it scaled up by `scale`. Whatever the model wrote is drawn or left
+out, never raised on (a box with swapped corners is drawn with its corners ordered):
 
->>> panel = render_frame(frame.image, parsed, frame.objects, frame.gripper, chain_text, title="step 3")
->>> panel.save("frame.png"); save_gif([panel, ...], "episode.gif")
+>>> import numpy as np
+>>> from ecot_jax.text.chains import parse_chain
+>>> parsed = parse_chain("VISIBLE OBJECTS: a cup [40, 40, 10, 10] GRIPPER POSITION: [5, 6] ACTION: x")
+>>> panel = render_frame(np.zeros((64, 64, 3), np.uint8), parsed, [("a cup", (10, 10, 40, 40))], [(5, 6)],
+...                      "VISIBLE OBJECTS: a cup [40, 40, 10, 10]", title="step 3")
+>>> panel.size                      # the 2x frame and the 560-pixel text panel
+(688, 200)
+
+In eval: `panel.save("frame.png")`, `save_gif([panel, ...], "episode.gif")`.
 """
 
 from __future__ import annotations

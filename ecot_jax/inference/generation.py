@@ -8,10 +8,13 @@ A generated robot answer is `<reasoning> ACTION: ▁ a1 .. a7 </s>`; the action 
 before EOS. (The reference HF `predict_action` took the last 7 ids *including* EOS, losing one
 action dimension; `eos_in_action=True` reproduces that, for comparisons only.)
 
->>> generator = ChainGenerator(sampler, tokenizer, prompt_style="vicuna", chain_layout="released")
->>> [g] = generator.generate(images, ["put the cup away"], ["TASK:"])
->>> g.chain_text[:30], g.action_ids.shape, g.action_valid
-('TASK: put the cup away PLAN: ', (7,), True)
+With a `Sampler` and the checkpoint's tokenizer,
+`ChainGenerator(sampler, tokenizer, prompt_style="vicuna", chain_layout="released")` and
+`[g] = generator.generate(images, ["put the cup away"], ["TASK:"])` give a `Generation` with
+`g.chain_text` like "TASK: put the cup away PLAN: ...", `g.action_ids` int32[7] and
+`g.action_valid`. Generated ids are untrusted: `decode_generation` turns any ids into a
+`Generation` with `problems`, never an exception; instructions that are not text, empty, or too
+long for the model's context are a ValueError (`checked_prompt_ids`).
 """
 
 from __future__ import annotations
