@@ -16,6 +16,11 @@ compressed per-episode records (reasoning + features; metadata is not needed for
 dropped). Later runs open the cache directly; it is keyed by the JSON's size, mtime and a hash of
 its first MiB and by the cache format version, so editing the JSON (or a new format) rebuilds it. Peak RAM is a few MiB whatever the file size.
 
+Every step is type-checked while the cache is built (`reasoning_schema`): a step whose fields are
+not strings, or whose boxes / gripper points are malformed, is left out (its frame trains
+action-only), counted in `coverage.num_bad_steps` and listed by `bad_steps()` / `summary()`
+with its file_path, episode id, step and reason.
+
 The join key is (file_path, episode_id, RAW step index): the index of the frame in the episode as
 stored in RLDS, before any standardisation dropped frames. The reference joins after
 `bridge_orig` has dropped timestep 0, so the frame that was raw step k+1 receives the reasoning of

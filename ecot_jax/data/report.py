@@ -78,6 +78,9 @@ def report(config, num_batches: int, seed: int) -> str:
                      f"{counters.truncations:,} truncated, {counters.dropped:,} rows dropped")
     else:
         lines.append("chains    none: no dataset of this mixture carries reasoning")
+    if counters.vlm_bad_images:
+        lines.append(f"images    {counters.vlm_bad_images:,} vision-language rows skipped: their image "
+                     "cannot be decoded (the log names the files)")
     timed_rows = rows - len(local_rows(first["is_robot"]))
     lines.append(f"speed     {timed_rows / seconds:,.1f} samples/s "
                  f"({(len(batches) - 1) / seconds:.2f} batches/s, after the first batch)")
