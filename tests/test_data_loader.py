@@ -2,6 +2,7 @@
 a real 8-device mesh, and the whole pipeline end to end on a generated synthetic world."""
 
 import json
+import os
 
 import jax
 import ml_collections
@@ -435,3 +436,25 @@ def test_importing_the_mixture_registry_does_not_import_tensorflow():
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('tensorflow', 'jax')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_a_truncated_shard_met_while_training_names_the_file(tmp_path, batcher, monkeypatch):
+    """Statistics were cached while the build was intact; the stream then meets the truncated
+    shard, and the error names it instead of TensorFlow's bare `DataLossError`."""
+    import glob
+
+    from ecot_jax.data.rlds import CorruptDatasetError
+    from ecot_jax.testing.rlds_fixtures import write_fixture
+
+    write_fixture("bridge_orig", str(tmp_path))
+    mixture = mixtures.Mixture("fixture_bridge", (mixtures.MixtureEntry("bridge", "bridge_orig", 1.0),))
+    monkeypatch.setitem(mixtures.MIXTURES, mixture.name, mixture)
+    config = data_config(root=str(tmp_path), mixture=mixture.name, robot_fraction=1.0, shuffle_buffer=1)
+    next(loader_lib.make_loader(config, batcher, loader_lib.batch_mesh(), seed=0).host_batches())
+    [shard] = glob.glob(str(tmp_path / "bridge_orig" / "*" / "*.tfrecord*"))
+    with open(shard, "r+b") as f:
+        f.truncate(os.path.getsize(shard) // 2)
+    batches = loader_lib.make_loader(config, batcher, loader_lib.batch_mesh(), seed=0).host_batches()
+    with pytest.raises(CorruptDatasetError, match=rf"{shard} \(bridge_orig: truncated record"):
+        for _ in range(4):
+            next(batches)

@@ -392,20 +392,15 @@ def _truncate_a_shard(build_dir) -> str:
     return path
 
 
-def test_a_truncated_record_file_is_named_in_statistics_and_in_the_stream(tmp_path):
-    """TensorFlow's DataLossError names no file; ours names the truncated shard."""
-    from ecot_jax.data.rlds import CorruptDatasetError, naming_corrupt_files
+def test_a_truncated_record_file_is_named_when_statistics_are_computed(tmp_path):
+    """TensorFlow's DataLossError names no file; ours names the truncated shard (the training
+    stream's case is tests/test_data_loader.py::test_a_truncated_shard_met_while_training_names_the_file)."""
+    from ecot_jax.data.rlds import CorruptDatasetError
 
     rf.write_fixture("bridge_orig", str(tmp_path))
-    builder = open_builder("bridge_orig", str(tmp_path))
-    _, stats = _trajectories("bridge_orig", tmp_path, train=True)  # statistics cached while intact
-    path = _truncate_a_shard(builder.data_dir)
+    path = _truncate_a_shard(open_builder("bridge_orig", str(tmp_path)).data_dir)
     with pytest.raises(CorruptDatasetError, match=rf"{path} \(bridge_orig: truncated record at \d+.*Re-download"):
-        _trajectories("bridge_orig", tmp_path, train=True, statistics_dir=str(tmp_path / "fresh"))
-    dataset, _ = make_trajectory_dataset("bridge_orig", str(tmp_path), train=True, statistics=stats, shuffle_files=False)
-    with pytest.raises(CorruptDatasetError, match=path):
-        with naming_corrupt_files([builder]):
-            list(dataset.as_numpy_iterator())
+        _trajectories("bridge_orig", tmp_path, train=True)
 
 
 def test_nan_states_or_actions_name_dataset_and_episode_and_cache_nothing(tmp_path):
