@@ -20,11 +20,18 @@ the answer only by default; `supervise_prompt=True` reproduces the reference ECo
 which supervises every token (embodied-CoT issue #32). Vision-language rows follow Prismatic's
 finetune dataset: each turn tokenized on its own, gpt turns (with their EOS) supervised.
 
->>> batcher = TokenBatcher(tokenizer, 64, "vicuna", ActionTokenizer.for_tokenizer(tokenizer))  # doctest: +SKIP
->>> batch = batcher.robot(["Put the cup away"], ["TASK: t PLAN: p"], action_ids[None])         # doctest: +SKIP
->>> tokenizer.decode(batch.tokens[0][batch.loss_mask[0]])                                      # doctest: +SKIP
-'TASK: t PLAN: p ACTION: <the 7 action characters></s>'
->>> [TokenKind(k).name for k in batch.kinds[0][batch.loss_mask[0]][:2]]                        # doctest: +SKIP
+>>> import tempfile
+>>> from ecot_jax.testing.tiny_tokenizer import build_tiny_tokenizer
+>>> from ecot_jax.text.tokenizer import load_tokenizer
+>>> tokenizer = load_tokenizer(build_tiny_tokenizer(tempfile.mkdtemp()))
+>>> actions = ActionTokenizer.for_tokenizer(tokenizer)
+>>> batcher = TokenBatcher(tokenizer, 96, "pure", actions)
+>>> batch = batcher.robot(["put the cup away"], ["TASK: t PLAN: p"], actions.encode(np.zeros((1, 7))))
+>>> batch.tokens.shape, int(batch.token_mask.sum())
+((1, 96), 33)
+>>> tokenizer.decode(batch.tokens[0][batch.loss_mask[0]]) == "TASK: t PLAN: p ACTION: " + chr(0xE080) * 7 + "</s>"
+True
+>>> [TokenKind(k).name for k in batch.kinds[0][batch.loss_mask[0]][:2]]
 ['TASK', 'TASK']
 """
 

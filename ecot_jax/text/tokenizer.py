@@ -10,8 +10,9 @@ SentencePiece-like BPE over `▁`-prefixed words with byte fallback, and the Lla
 and saves it with `save_pretrained` as a `LlamaTokenizer`, so `AutoTokenizer.from_pretrained`
 builds it through the same code path as a real OpenVLA / Llama-2 checkpoint's tokenizer.
 
->>> tok = load_tokenizer(train_tiny_tokenizer(["pick up the cup"], "/tmp/tiny_tok_doc"))  # doctest: +SKIP
->>> tok("pick up").input_ids[0], tok.vocab_size, tok.pad_token_id                          # doctest: +SKIP
+>>> import tempfile
+>>> tok = load_tokenizer(train_tiny_tokenizer(["pick up the cup"], tempfile.mkdtemp()))
+>>> tok("pick up").input_ids[0], tok.vocab_size, tok.pad_token_id
 (1, 1024, 1024)
 """
 
