@@ -1,10 +1,18 @@
 """Pictures of evaluated frames: boxes, predicted vs true gripper points, chain text beside the frame.
 
 Ground truth is green, predictions are red. Coordinates are pixels of the stored image (256x256
-`image_0` for Bridge), drawn on it scaled up by `scale`.
+`image_0` for Bridge), drawn on it scaled up by `scale`. Whatever the model wrote is drawn or left
+out, never raised on (a box with swapped corners is drawn with its corners ordered):
 
->>> panel = render_frame(frame.image, parsed, frame.objects, frame.gripper, chain_text, title="step 3")
->>> panel.save("frame.png"); save_gif([panel, ...], "episode.gif")
+>>> import numpy as np
+>>> from ecot_jax.text.chains import parse_chain
+>>> parsed = parse_chain("VISIBLE OBJECTS: a cup [40, 40, 10, 10] GRIPPER POSITION: [5, 6] ACTION: x")
+>>> panel = render_frame(np.zeros((64, 64, 3), np.uint8), parsed, [("a cup", (10, 10, 40, 40))], [(5, 6)],
+...                      "VISIBLE OBJECTS: a cup [40, 40, 10, 10]", title="step 3")
+>>> panel.size                      # the 2x frame and the 560-pixel text panel
+(688, 200)
+
+In eval: `panel.save("frame.png")`, `save_gif([panel, ...], "episode.gif")`.
 """
 
 from __future__ import annotations
@@ -31,11 +39,22 @@ def _font(size: int) -> ImageFont.ImageFont:
         return ImageFont.load_default()
 
 
+def _on_canvas(values, size: tuple[int, int], scale: float) -> list[float]:
+    """Scaled coordinates clipped to just outside the canvas: a model's box may lie anywhere
+    (`parse_chain` bounds it to +-COORDINATE_LIMIT), and only the visible part is drawn."""
+    width, height = size
+    limits = [width, height] * (len(values) // 2)
+    return [min(max(float(v) * scale, -8.0), limit + 8.0) for v, limit in zip(values, limits)]
+
+
 def _boxes(draw: ImageDraw.ImageDraw, objects, color, scale: float, font, label_below: bool) -> None:
     for name, box in objects or []:
         if len(box) != 4:
             continue
-        x0, y0, x1, y1 = (float(v) * scale for v in box)
+        x0, y0, x1, y1 = _on_canvas(box, draw.im.size, scale)
+        # PIL needs x0 <= x1 and y0 <= y1; a generated box may have its corners swapped.
+        x0, x1 = sorted((x0, x1))
+        y0, y1 = sorted((y0, y1))
         draw.rectangle([x0, y0, x1, y1], outline=color, width=2)
         position = (x0 + 2, y1 + 1 if label_below else y0 - 14)
         label = str(name)[:24]
@@ -44,7 +63,7 @@ def _boxes(draw: ImageDraw.ImageDraw, objects, color, scale: float, font, label_
 
 
 def _points(draw: ImageDraw.ImageDraw, points, color, scale: float, cross: bool) -> None:
-    points = [(float(p[0]) * scale, float(p[1]) * scale) for p in points or [] if len(p) >= 2]
+    points = [tuple(_on_canvas(p[:2], draw.im.size, scale)) for p in points or [] if len(p) >= 2]
     if len(points) > 1:
         draw.line(points, fill=color, width=1)
     for i, (x, y) in enumerate(points):
