@@ -1,0 +1,110 @@
+"""`python -m ecot_jax.labeling --dataset bridge_orig --data_dir DIR --out OUT [--detector ...]
+[--vlm ...] [--llm ...] [--episodes N] [--workers K]`
+
+Labels a dataset with ECoT reasoning into OUT/embodied_features_<dataset>.json (resumable: run
+the same command again after an interruption). Backend specs: see `ecot_jax.labeling.backends`.
+On a synthetic world (`python -m ecot_jax.data.synthetic --out W`), the test backends run with
+`--data_dir W/tfds --detector synthetic-masks:noise=2,miss=0.2 --vlm synthetic-caption
+--llm template`, and `--quality` also writes OUT/quality.json against the world's ground truth.
+
+`python -m ecot_jax.labeling merge A.json B.json ... --out MERGED.json` merges shard outputs.
+
+Errors a user can fix (unknown dataset, missing state keys, bad backend spec, missing package)
+print one `error:` line and exit with status 2. (A local error boundary: the project-wide one in
+`ecot_jax/cli.py` has not landed yet.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+
+def _shard(text: str) -> tuple[int, int]:
+    index, _, count = text.partition("/")
+    try:
+        index, count = int(index), int(count)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard must look like 0/4, got {text!r}") from None
+    if not 0 <= index < count:
+        raise argparse.ArgumentTypeError(f"--shard {text!r}: need 0 <= index < count")
+    return index, count
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m ecot_jax.labeling", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", required=True, help="an OXE registry name, e.g. bridge_orig")
+    p.add_argument("--data_dir", required=True, help="folder holding <dataset>/<version>/ (or a build folder)")
+    p.add_argument("--out", required=True, help="output folder (resumable)")
+    p.add_argument("--detector", default="synthetic-masks", help="object detector spec")
+    p.add_argument("--gripper-detector", default=None, help="gripper detector spec (default: --detector)")
+    p.add_argument("--vlm", default="synthetic-caption", help="scene describer spec")
+    p.add_argument("--llm", default="template", help="reasoning chat model spec")
+    p.add_argument("--episodes", type=int, default=None, help="label at most N episodes")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--split", default="all", help="TFDS split (default: every episode)")
+    p.add_argument("--shard", type=_shard, default=(0, 1), help="i/n: every n-th episode from i")
+    p.add_argument("--primitive-threshold", type=float, default=None,
+                   help="movement-primitive sign threshold in the dataset's units (reference 0.03 m)")
+    p.add_argument("--inlier-px", type=float, default=6.0, help="RANSAC inlier threshold (px)")
+    p.add_argument("--quality", action="store_true", help="also write OUT/quality.json (synthetic worlds)")
+    return p
+
+
+def _merge(argv) -> int:
+    from ecot_jax.labeling.writer import merge_files
+
+    p = argparse.ArgumentParser(prog="python -m ecot_jax.labeling merge")
+    p.add_argument("inputs", nargs="+")
+    p.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+    print(json.dumps(merge_files(args.inputs, args.out)))
+    return 0
+
+
+def _label(argv) -> int:
+    args = _parser().parse_args(argv)
+    if args.episodes is not None and args.episodes < 1:
+        raise SystemExit(f"error: --episodes must be >= 1, got {args.episodes}")
+    from ecot_jax.labeling.backends import BackendSpecs
+    from ecot_jax.labeling.gripper import GripperSettings
+    from ecot_jax.labeling.pipeline import RunConfig, output_path, run
+    from ecot_jax.labeling.primitives import PrimitiveRule
+
+    rule = PrimitiveRule() if args.primitive_threshold is None else PrimitiveRule(threshold=args.primitive_threshold)
+    config = RunConfig(
+        dataset=args.dataset, data_dir=args.data_dir, out=args.out,
+        backends=BackendSpecs(args.detector, args.vlm, args.llm, args.gripper_detector, args.data_dir),
+        rule=rule, gripper=GripperSettings(inlier_threshold_px=args.inlier_px),
+        episodes=args.episodes, split=args.split, shard=args.shard, workers=max(1, args.workers))
+    log = lambda line: print(line, flush=True)
+    summary = run(config, log=log)
+    log(f"wrote {output_path(args.out, args.dataset)}")
+    log(json.dumps(summary, indent=1))
+    if args.quality:
+        from ecot_jax.labeling.quality import write_quality
+
+        quality = write_quality(config)
+        log(f"wrote {os.path.join(args.out, 'quality.json')}")
+        log(json.dumps(quality, indent=1))
+    return 0
+
+
+def main(argv=None) -> int:
+    from ecot_jax.labeling.errors import LabelingError
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        return _merge(argv[1:]) if argv[:1] == ["merge"] else _label(argv)
+    except (LabelingError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
