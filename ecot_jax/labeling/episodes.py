@@ -39,6 +39,7 @@ class LabelEpisode:
     raw_steps: np.ndarray      # int32[T] raw RLDS step of each frame
     images: np.ndarray         # uint8[T, H, W, 3] primary camera
     proprio: np.ndarray        # f32[T, P] standardised state
+    actions: np.ndarray        # f32[T, 7] standardised, un-normalised actions
     instruction: str
 
     @property
@@ -83,8 +84,13 @@ def read_episodes(name: str, data_dir: str, *, split: str = "all", limit: int | 
     except KeyError as error:
         raise UnknownDatasetError(str(error.args[0])) from None
     builder = open_build(name, data_dir)
-    trajectories = read_trajectories(builder, spec, split=split, shuffle_files=False,
-                                     num_parallel_reads=1, num_parallel_calls=1)
+    try:   # the standardisation is traced here: a raw schema without the spec's keys fails now
+        trajectories = read_trajectories(builder, spec, split=split, shuffle_files=False,
+                                         num_parallel_reads=1, num_parallel_calls=1)
+    except KeyError as error:
+        raise MissingStateError(
+            f"{builder.data_dir} lacks key {error.args[0]} that the {name} standardisation "
+            f"({spec.standardize.__qualname__}) reads: is this build really {name}?") from None
     shard_index, num_shards = shard
     iterator = trajectories.as_numpy_iterator()
     index = -1
@@ -124,4 +130,5 @@ def _to_episode(name: str, index: int, trajectory: dict) -> LabelEpisode:
         raw_steps=np.asarray(trajectory["raw_step"], np.int32),
         images=np.stack([_decode(image) for image in images]),
         proprio=np.asarray(trajectory["observation"]["proprio"], np.float32),
+        actions=np.asarray(trajectory["action"], np.float32),
         instruction=next((s for s in instructions if s), ""))

@@ -78,13 +78,24 @@ def _cached(work: str, stage: str, compute):
     return value, False
 
 
-def label_episode(episode, backends: Backends, config: RunConfig, layout) -> dict:
+def primitive_labels(episode, settings, rule: PrimitiveRule) -> tuple[list[str], np.ndarray]:
+    """Movement primitives of the kept frames and their end-effector states f64[T, 7]."""
+    states = end_effector_states(episode.proprio, settings.layout)
+    window = states
+    if settings.last_state_from_action and len(states):
+        following = states[-1].copy()
+        following[:6] += episode.actions[-1, :6]
+        window = np.concatenate([states, following[None]])
+    return movement_primitives(window, rule)[:len(states)], states
+
+
+def label_episode(episode, backends: Backends, config: RunConfig, settings) -> dict:
     """Runs (or reuses) every stage of one episode; returns the finished-episode file content."""
     work = os.path.join(config.out, "work", episode.key)
 
     def primitives():
-        states = end_effector_states(episode.proprio, layout)
-        return {"moves": movement_primitives(states, config.rule), "xyz": states[:, :3].tolist()}
+        moves, states = primitive_labels(episode, settings, config.rule)
+        return {"moves": moves, "xyz": states[:, :3].tolist()}
 
     prim, _ = _cached(work, "primitives", primitives)
     xyz = np.asarray(prim["xyz"], np.float64)
@@ -132,13 +143,13 @@ def label_episode(episode, backends: Backends, config: RunConfig, layout) -> dic
 _WORKER: dict = {}
 
 
-def _init_worker(config: RunConfig, layout) -> None:
-    _WORKER.update(config=config, layout=layout, backends=make_backends(config.backends))
+def _init_worker(config: RunConfig, settings) -> None:
+    _WORKER.update(config=config, settings=settings, backends=make_backends(config.backends))
 
 
 def _work(episode) -> tuple[str, dict | None, str | None]:
     try:
-        result = label_episode(episode, _WORKER["backends"], _WORKER["config"], _WORKER["layout"])
+        result = label_episode(episode, _WORKER["backends"], _WORKER["config"], _WORKER["settings"])
         return episode.key, result, None
     except Exception as error:   # one episode's failure never stops the run
         return episode.key, None, f"{type(error).__name__}: {error}\n{traceback.format_exc(limit=3)}"
@@ -203,7 +214,7 @@ def run(config: RunConfig, log=print) -> dict:
         _progress(counts["labelled"] + len(errors), result, key, error, log)
 
     if config.workers <= 1:
-        _init_worker(config, settings.layout)
+        _init_worker(config, settings)
         for episode in episodes:
             counts["seen"] += 1
             if episode.key in finished:
@@ -213,7 +224,7 @@ def run(config: RunConfig, log=print) -> dict:
     else:
         context = multiprocessing.get_context("spawn")   # TensorFlow's threads do not survive fork
         with concurrent.futures.ProcessPoolExecutor(config.workers, mp_context=context, initializer=_init_worker,
-                                                    initargs=(config, settings.layout)) as pool:
+                                                    initargs=(config, settings)) as pool:
             pending = set()
             for episode in episodes:
                 counts["seen"] += 1

@@ -38,6 +38,10 @@ class DatasetSettings:
     layout: StateLayout
     rule: PrimitiveRule = PrimitiveRule()
     image_view: str = "primary"
+    # The standardisation dropped the episode's last state but its last kept action is the
+    # state difference to it (bridge_orig relabels actions from states): the primitive windows
+    # then see that state again, as the reference's (which read raw episodes) do.
+    last_state_from_action: bool = False
 
 
 _EULER = StateLayout((0, 1, 2), "euler", 3, 7)
@@ -64,4 +68,5 @@ def settings_for(name: str, rule: PrimitiveRule | None = None) -> DatasetSetting
             "camera fit cannot be computed. Label a dataset with EEF states (POS_EULER / POS_QUAT).")
     if spec.name in _CLOSED_IS_HIGH:
         layout = dataclasses.replace(layout, gripper_open_is_high=False)
-    return DatasetSettings(spec.name, layout, rule or PrimitiveRule())
+    return DatasetSettings(spec.name, layout, rule or PrimitiveRule(),
+                           last_state_from_action=spec.name == "bridge_orig")

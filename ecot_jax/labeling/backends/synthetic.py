@@ -36,10 +36,12 @@ class SyntheticWorld:
 
     def __init__(self, root: str):
         root = os.path.abspath(os.path.expanduser(root))
-        for candidate in (root, os.path.dirname(root), os.path.dirname(os.path.dirname(root))):
+        candidate = root
+        for _ in range(4):      # the world root, its tfds/, tfds/<name>/ or a build folder
             if os.path.isfile(os.path.join(candidate, "manifest.json")):
                 root = candidate
                 break
+            candidate = os.path.dirname(candidate)
         else:
             raise LabelingError(f"{root} is not inside a synthetic world (no manifest.json); the "
                                 "synthetic test backends only work on `python -m ecot_jax.data.synthetic` output")

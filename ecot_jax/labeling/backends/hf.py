@@ -1,0 +1,130 @@
+"""Real models through transformers, loaded from a local weights folder (`save_pretrained`
+layout; nothing is downloaded: `local_files_only=True`).
+
+- `GroundingDinoDetector`: Grounding DINO (the reference's object detector; box 0.3 / text 0.2).
+- `OwlDetector`: OWL-ViT or OWLv2 (the reference's gripper detector is OWL-ViT).
+- `TransformersDescriber`: any image-text-to-text model with a processor (BLIP, LLaVA, ...).
+- `TransformersChatModel`: any causal LM; the tokenizer's chat template when it has one.
+
+These need PyTorch: `pip install -e '.[label]'`. Without it a MissingDependencyError says so.
+Images are uint8[H, W, 3]; boxes come back in that image's pixels.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from ecot_jax.labeling.backends.base import Detection, FrameContext
+from ecot_jax.labeling.errors import MissingDependencyError
+
+
+def _torch():
+    try:
+        import torch
+    except ImportError:
+        raise MissingDependencyError(
+            "the transformers backends need PyTorch: pip install -e '.[label]' (or pip install torch)") from None
+    return torch
+
+
+def _pil(image: np.ndarray):
+    from PIL import Image
+
+    return Image.fromarray(np.asarray(image, np.uint8))
+
+
+class _Loaded:
+    def __init__(self, path: str, auto_model: str, device: str):
+        import transformers
+
+        self.torch = _torch()
+        self.device = device
+        self.processor = transformers.AutoProcessor.from_pretrained(path, local_files_only=True)
+        self.model = getattr(transformers, auto_model).from_pretrained(path, local_files_only=True).to(device).eval()
+
+
+class GroundingDinoDetector(_Loaded):
+    """`detect(image, phrases)`: the phrases joined into Grounding DINO's "a. b. c." prompt."""
+
+    def __init__(self, path: str, box_threshold: float = 0.3, text_threshold: float = 0.2, device: str = "cpu"):
+        super().__init__(path, "AutoModelForZeroShotObjectDetection", device)
+        self.box_threshold, self.text_threshold = box_threshold, text_threshold
+
+    def detect(self, image, phrases: Sequence[str], context: FrameContext | None = None) -> list[Detection]:
+        text = " ".join(p.strip().rstrip(".") + "." for p in phrases)
+        inputs = self.processor(images=_pil(image), text=text, return_tensors="pt").to(self.device)
+        with self.torch.no_grad():
+            outputs = self.model(**inputs)
+        result = self.processor.post_process_grounded_object_detection(
+            outputs, inputs["input_ids"], threshold=self.box_threshold, text_threshold=self.text_threshold,
+            target_sizes=[image.shape[:2]])[0]
+        labels = result.get("text_labels", result.get("labels"))
+        return [Detection(float(s), str(l), tuple(float(v) for v in b))
+                for s, l, b in zip(result["scores"].tolist(), labels, result["boxes"].tolist())]
+
+
+class OwlDetector(_Loaded):
+    """OWL-ViT (`version="owlvit"`) or OWLv2: one query per phrase."""
+
+    def __init__(self, path: str, version: str = "owlvit", threshold: float = 0.1, device: str = "cpu"):
+        super().__init__(path, "AutoModelForZeroShotObjectDetection", device)
+        self.version, self.threshold = version, threshold
+
+    def detect(self, image, phrases: Sequence[str], context: FrameContext | None = None) -> list[Detection]:
+        phrases = list(phrases)
+        inputs = self.processor(text=[phrases], images=_pil(image), return_tensors="pt", padding=True).to(self.device)
+        with self.torch.no_grad():
+            outputs = self.model(**inputs)
+        height, width = image.shape[:2]
+        # OWLv2 pads to a square of the longer side; its boxes are relative to that square.
+        side = max(height, width)
+        target = (side, side) if self.version == "owlv2" else (height, width)
+        result = self.processor.post_process_grounded_object_detection(
+            outputs, threshold=self.threshold, target_sizes=[target], text_labels=[phrases])[0]
+        return [Detection(float(s), phrases[int(l)], tuple(float(v) for v in b))
+                for s, l, b in zip(result["scores"].tolist(), result["labels"].tolist(), result["boxes"].tolist())]
+
+
+class TransformersDescriber(_Loaded):
+    """Answers the scene prompt about one image; greedy, `max_new_tokens` (reference: 64)."""
+
+    def __init__(self, path: str, max_new_tokens: int = 64, device: str = "cpu"):
+        super().__init__(path, "AutoModelForImageTextToText", device)
+        self.max_new_tokens = max_new_tokens
+
+    def describe(self, image, prompt: str, context: FrameContext | None = None) -> str:
+        inputs = self.processor(images=_pil(image), text=prompt, return_tensors="pt").to(self.device)
+        with self.torch.no_grad():
+            ids = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False)
+        prompt_ids = inputs.get("input_ids")
+        if prompt_ids is not None and ids.shape[1] > prompt_ids.shape[1] and \
+                bool((ids[0, :prompt_ids.shape[1]] == prompt_ids[0]).all()):
+            ids = ids[:, prompt_ids.shape[1]:]       # decoder-only VLMs echo the prompt
+        return self.processor.batch_decode(ids, skip_special_tokens=True)[0].strip()
+
+
+class TransformersChatModel:
+    """A local causal LM as the reasoning model; greedy decoding of `max_new_tokens`."""
+
+    def __init__(self, path: str, max_new_tokens: int = 2048, device: str = "cpu"):
+        import transformers
+
+        self.torch = _torch()
+        self.device, self.max_new_tokens = device, max_new_tokens
+        self.tokenizer = transformers.AutoTokenizer.from_pretrained(path, local_files_only=True)
+        self.model = transformers.AutoModelForCausalLM.from_pretrained(path, local_files_only=True).to(device).eval()
+
+    def _prompt(self, messages: list[dict]) -> str:
+        if getattr(self.tokenizer, "chat_template", None):
+            return self.tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        turns = [f"{m['role'].capitalize()}: {m['content']}" for m in messages]
+        return "\n\n".join(turns) + "\n\nAssistant:"
+
+    def chat(self, messages: list[dict]) -> str:
+        inputs = self.tokenizer(self._prompt(messages), return_tensors="pt").to(self.device)
+        with self.torch.no_grad():
+            ids = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False,
+                                      pad_token_id=self.tokenizer.pad_token_id or self.tokenizer.eos_token_id)
+        return self.tokenizer.decode(ids[0, inputs["input_ids"].shape[1]:], skip_special_tokens=True)
