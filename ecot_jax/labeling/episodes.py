@@ -88,8 +88,9 @@ def read_episodes(name: str, data_dir: str, *, split: str = "all", limit: int | 
         trajectories = read_trajectories(builder, spec, split=split, shuffle_files=False,
                                          num_parallel_reads=1, num_parallel_calls=1)
     except KeyError as error:
+        key = str(error.args[0]).removeprefix("KeyError: ")   # autograph re-raises it as text
         raise MissingStateError(
-            f"{builder.data_dir} lacks key {error.args[0]} that the {name} standardisation "
+            f"{builder.data_dir} lacks key {key} that the {name} standardisation "
             f"({spec.standardize.__qualname__}) reads: is this build really {name}?") from None
     shard_index, num_shards = shard
     iterator = trajectories.as_numpy_iterator()

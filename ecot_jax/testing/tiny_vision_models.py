@@ -68,7 +68,7 @@ def save_tiny_owl(path, version: str = "owlvit") -> Path:
     prefix = "OwlViT" if version == "owlvit" else "Owlv2"
     text = dict(vocab_size=len(tokenizer), bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
                 pad_token_id=0, hidden_size=32, intermediate_size=37, num_hidden_layers=1,
-                num_attention_heads=2, max_position_embeddings=16)
+                num_attention_heads=2, max_position_embeddings=64)
     vision = dict(hidden_size=32, intermediate_size=37, num_hidden_layers=1, num_attention_heads=2,
                   image_size=32, patch_size=8)
     config = getattr(t, f"{prefix}Config")(text_config=text, vision_config=vision, projection_dim=32)
