@@ -221,7 +221,7 @@ def test_kill_minus_9_then_rerun_gives_the_same_output(labelled, world, tmp_path
     assert not (out / "embodied_features_bridge_orig.json").exists()
     done_before = len(os.listdir(out / "episodes"))
     assert 1 <= done_before < 3
-    result = subprocess.run(command + ["--workers", "2"], env=env, capture_output=True, text=True, timeout=300)
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"]["resumed"] == done_before
