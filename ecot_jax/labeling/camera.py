@@ -135,10 +135,11 @@ def _local_fit(points, pixels, inliers, threshold):
 
 
 def ransac_projection(points, pixels, *, threshold: float = 8.0, iterations: int = 300,
-                      seed: int = 0) -> CameraFit:
+                      seed: int = 0, adaptive: bool = True) -> CameraFit:
     """LO-RANSAC over minimal 6-point DLT fits: each best-so-far consensus is refitted on all
     its inliers (DLT, then pixel-error refinement) and re-selected; the largest consensus (ties:
-    lower total inlier error) wins. Raises ValueError when fewer than 6 points or only
+    lower total inlier error) wins; `adaptive` widens `threshold` to 3 sigma of the estimated
+    detector noise when that is larger. Raises ValueError when fewer than 6 points or only
     degenerate (coplanar) configurations exist."""
     points = np.asarray(points, np.float64)
     pixels = np.asarray(pixels, np.float64)
@@ -169,6 +170,17 @@ def ransac_projection(points, pixels, *, threshold: float = 8.0, iterations: int
     if best_matrix is None:
         raise ValueError(f"RANSAC found no consensus of >= {MIN_POINTS} non-coplanar points within "
                          f"{threshold} px among {count} detections")
+    if adaptive:
+        # Detector noise above the threshold would make RANSAC keep a lucky, overfitted subset:
+        # estimate the noise from the median residual of all points (robust while most are
+        # inliers; a Rayleigh median is 1.1774 sigma)
+        # and widen the threshold to 3 sigma when that is larger, then polish once more.
+        sigma = float(np.median(_errors(best_matrix, points, pixels))) / 1.1774
+        wider = 3.0 * sigma
+        if wider > threshold:
+            matrix, inliers = _local_fit(points, pixels, _errors(best_matrix, points, pixels) <= wider, wider)
+            if matrix is not None and inliers.sum() >= best_inliers.sum():
+                best_matrix, best_inliers = matrix, inliers
     return CameraFit(best_matrix, best_inliers, _errors(best_matrix, points, pixels))
 
 

@@ -23,7 +23,6 @@ import dataclasses
 import multiprocessing
 import os
 import shutil
-import sys
 import time
 import traceback
 

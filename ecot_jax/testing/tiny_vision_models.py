@@ -8,7 +8,6 @@ weights are random, so what they detect or say is meaningless.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 _WORDS = ["a", "an", "the", "red", "blue", "green", "block", "bowl", "ball", "plate", "black", "robotic",
