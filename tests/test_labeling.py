@@ -256,3 +256,14 @@ def test_a_detector_that_finds_nothing_is_recorded_not_fatal(world, tmp_path):
     labels = json.loads((out / "embodied_features_bridge_orig.json").read_text())
     record = next(iter(next(iter(labels.values())).values()))
     assert record["features"]["gripper_position"] is None and not any(record["features"]["bboxes"])
+
+
+def test_streamed_output_equals_json_dump_of_the_merged_records(tmp_path):
+    episodes = tmp_path / "episodes"
+    records = {"b": {"10": {"x": [1, 2]}, "2": {"x": "é"}}, "a": {"0": {"x": None}}}
+    for n, (fp, eid) in enumerate([("b", "10"), ("a", "0"), ("b", "2")]):
+        writer.write_json(episodes / f"{n}.json", {"record": {fp: {eid: records[fp][eid]}}, "report": {"n": n}})
+    reports = writer.write_episode_files(str(episodes), str(tmp_path / "out.json"))
+    assert [r["n"] for r in reports] == [0, 1, 2]
+    assert (tmp_path / "out.json").read_text() == json.dumps(writer.merge_records([records]))
+    assert list(json.loads((tmp_path / "out.json").read_text())["b"]) == ["2", "10"]

@@ -124,3 +124,14 @@ def test_vlm_and_causal_lm_backends_generate_text(hf_dir, tiny_tokenizer_dir):
 
     steps, report = write_reasoning(chat, "lift", {1: "stop"}, settings=ReasoningSettings(max_continuations=1, retries=0))
     assert steps == {} and report["missing_steps"] == [1] and report["continuations"] <= 1
+
+
+def test_missing_torch_names_the_extra(monkeypatch):
+    import sys
+
+    from ecot_jax.labeling.backends import hf
+    from ecot_jax.labeling.errors import MissingDependencyError
+
+    monkeypatch.setitem(sys.modules, "torch", None)
+    with pytest.raises(MissingDependencyError, match=r"pip install -e '\.\[label\]'"):
+        hf._torch()

@@ -34,7 +34,7 @@ from ecot_jax.labeling import scene as scene_stage
 from ecot_jax.labeling.backends import Backends, BackendSpecs, make_backends
 from ecot_jax.labeling.errors import OutputMismatchError
 from ecot_jax.labeling.primitives import PrimitiveRule, end_effector_states, movement_primitives
-from ecot_jax.labeling.writer import collect_episode_files, episode_record, read_json, write_json
+from ecot_jax.labeling.writer import episode_record, read_json, write_episode_files, write_json
 
 STAGES = ("primitives", "gripper", "scene", "reasoning")
 
@@ -237,16 +237,13 @@ def run(config: RunConfig, log=print) -> dict:
                         handle(*future.result())
             for future in concurrent.futures.as_completed(pending):
                 handle(*future.result())
-    merged = collect_episode_files(finished_dir)
-    write_json(output_path(config.out, config.dataset), merged)
-    summary = summarise(finished_dir, counts, errors, time.perf_counter() - started)
+    reports = write_episode_files(finished_dir, output_path(config.out, config.dataset))
+    summary = summarise(reports, counts, errors, time.perf_counter() - started)
     write_json(os.path.join(config.out, "summary.json"), summary)
     return summary
 
 
-def summarise(finished_dir: str, counts: dict, errors: dict, seconds: float) -> dict:
-    reports = [read_json(os.path.join(finished_dir, n))["report"]
-               for n in sorted(os.listdir(finished_dir)) if n.endswith(".json")]
+def summarise(reports: list[dict], counts: dict, errors: dict, seconds: float) -> dict:
     return {
         "episodes": {"finished": len(reports), "labelled_now": counts["labelled"],
                      "resumed": counts["resumed"], "errors": len(errors)},

@@ -99,7 +99,30 @@ def merge_files(inputs: Sequence[str], out: str) -> dict:
     return {"files": len(inputs), "episodes": sum(len(v) for v in merged.values())}
 
 
-def collect_episode_files(directory: str) -> dict:
-    """The merged records of every finished-episode file `*.json` in `directory`."""
+def write_episode_files(directory: str, out: str) -> list[dict]:
+    """Writes the released-format file `out` from every finished-episode file `*.json` in
+    `directory` ({"record": {file_path: {id: record}}, "report": ...}), streaming: one episode
+    in memory at a time, whatever the dataset size (the bytes equal `json.dump` of the merged
+    dict). Returns the episodes' reports."""
     names = sorted(n for n in os.listdir(directory) if n.endswith(".json")) if os.path.isdir(directory) else []
-    return merge_records(read_json(os.path.join(directory, n))["record"] for n in names)
+    index: dict[str, dict[str, str]] = {}
+    reports = []
+    for name in names:
+        content = read_json(os.path.join(directory, name))
+        reports.append(content["report"])
+        for file_path, episodes in content["record"].items():
+            for episode_id in episodes:
+                index.setdefault(file_path, {})[episode_id] = name
+    with atomic_path(out) as tmp:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write("{")
+            for i, file_path in enumerate(sorted(index)):
+                f.write((", " if i else "") + json.dumps(file_path) + ": {")
+                ids = sorted(index[file_path], key=_id_order)
+                for j, episode_id in enumerate(ids):
+                    record = read_json(os.path.join(directory, index[file_path][episode_id]))["record"]
+                    f.write((", " if j else "") + json.dumps(episode_id) + ": "
+                            + json.dumps(record[file_path][episode_id]))
+                f.write("}")
+            f.write("}")
+    return reports

@@ -44,7 +44,8 @@ class SyntheticWorld:
             candidate = os.path.dirname(candidate)
         else:
             raise LabelingError(f"{root} is not inside a synthetic world (no manifest.json); the "
-                                "synthetic test backends only work on `python -m ecot_jax.data.synthetic` output")
+                                "synthetic test backends only work on `python -m ecot_jax.data.synthetic` output; "
+                                "for real data choose real backends with --detector / --vlm / --llm")
         with open(os.path.join(root, "manifest.json")) as f:
             self.manifest = json.load(f)
         self.root = root
