@@ -240,6 +240,8 @@ def test_bad_inputs_give_named_errors(world, tmp_path, capsys):
     assert "lacks key 'end_effector_cartesian_pos'" in capsys.readouterr().err
     assert main(_args(world, tmp_path / "c") + ["--llm", "gpt:path=x"]) == 2
     assert "unknown chat model 'gpt'" in capsys.readouterr().err
+    assert main(_args(world, tmp_path / "e") + ["--llm", f"hf-llm:path={tmp_path / 'no_weights'}"]) == 2
+    assert "not a folder of local weights" in capsys.readouterr().err
     # Other settings into an existing output folder would mix label sets.
     assert main(_args(world, tmp_path / "d", "--episodes", "1")) == 0
     assert main(_args(world, tmp_path / "d", "--episodes", "1", "--inlier-px", "3")) == 2

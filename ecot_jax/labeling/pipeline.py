@@ -19,6 +19,7 @@ recorded in the episode's report and counted in the summary.
 from __future__ import annotations
 
 import concurrent.futures
+from concurrent.futures.process import BrokenProcessPool
 import dataclasses
 import multiprocessing
 import os
@@ -32,7 +33,7 @@ from ecot_jax.labeling import gripper as gripper_stage
 from ecot_jax.labeling import reasoning as reasoning_stage
 from ecot_jax.labeling import scene as scene_stage
 from ecot_jax.labeling.backends import Backends, BackendSpecs, make_backends
-from ecot_jax.labeling.errors import OutputMismatchError
+from ecot_jax.labeling.errors import LabelingError, OutputMismatchError
 from ecot_jax.labeling.primitives import PrimitiveRule, end_effector_states, movement_primitives
 from ecot_jax.labeling.writer import episode_record, read_json, write_episode_files, write_json
 
@@ -188,6 +189,24 @@ def _check_out(config: RunConfig) -> None:
         write_json(run_path, wanted)
 
 
+def _run_pool(config, settings, context, episodes, finished, counts, handle) -> None:
+    with concurrent.futures.ProcessPoolExecutor(config.workers, mp_context=context, initializer=_init_worker,
+                                                initargs=(config, settings)) as pool:
+        pending = set()
+        for episode in episodes:
+            counts["seen"] += 1
+            if episode.key in finished:
+                counts["resumed"] += 1
+                continue
+            pending.add(pool.submit(_work, episode))
+            if len(pending) >= 2 * config.workers:   # bound the episodes held in memory
+                done, pending = concurrent.futures.wait(pending, return_when="FIRST_COMPLETED")
+                for future in done:
+                    handle(*future.result())
+        for future in concurrent.futures.as_completed(pending):
+            handle(*future.result())
+
+
 def run(config: RunConfig, log=print) -> dict:
     """Label the episodes of `config`; returns (and writes) the summary."""
     from ecot_jax.labeling.episodes import read_episodes
@@ -222,21 +241,11 @@ def run(config: RunConfig, log=print) -> dict:
             handle(*_work(episode))
     else:
         context = multiprocessing.get_context("spawn")   # TensorFlow's threads do not survive fork
-        with concurrent.futures.ProcessPoolExecutor(config.workers, mp_context=context, initializer=_init_worker,
-                                                    initargs=(config, settings)) as pool:
-            pending = set()
-            for episode in episodes:
-                counts["seen"] += 1
-                if episode.key in finished:
-                    counts["resumed"] += 1
-                    continue
-                pending.add(pool.submit(_work, episode))
-                if len(pending) >= 2 * config.workers:   # bound the episodes held in memory
-                    done, pending = concurrent.futures.wait(pending, return_when="FIRST_COMPLETED")
-                    for future in done:
-                        handle(*future.result())
-            for future in concurrent.futures.as_completed(pending):
-                handle(*future.result())
+        try:
+            _run_pool(config, settings, context, episodes, finished, counts, handle)
+        except BrokenProcessPool:
+            raise LabelingError("a labelling worker process died (it could not build its backends, or ran "
+                                "out of memory); run with --workers 1 to see the error") from None
     reports = write_episode_files(finished_dir, output_path(config.out, config.dataset))
     summary = summarise(reports, counts, errors, time.perf_counter() - started)
     write_json(os.path.join(config.out, "summary.json"), summary)

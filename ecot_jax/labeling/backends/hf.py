@@ -17,7 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from ecot_jax.labeling.backends.base import Detection, FrameContext
-from ecot_jax.labeling.errors import MissingDependencyError
+from ecot_jax.labeling.errors import BackendSpecError, MissingDependencyError
 
 
 def _torch():
@@ -27,6 +27,15 @@ def _torch():
         raise MissingDependencyError(
             "the transformers backends need PyTorch: pip install -e '.[label]' (or pip install torch)") from None
     return torch
+
+
+def _local_dir(path: str) -> str:
+    import os
+
+    if not os.path.isdir(os.path.expanduser(path)):
+        raise BackendSpecError(f"cannot load a model from {path!r}: not a folder of local weights "
+                               "(the save_pretrained layout: config.json, weights, processor files)")
+    return os.path.expanduser(path)
 
 
 def _pil(image: np.ndarray):
@@ -41,8 +50,12 @@ class _Loaded:
 
         self.torch = _torch()
         self.device = device
-        self.processor = transformers.AutoProcessor.from_pretrained(path, local_files_only=True)
-        self.model = getattr(transformers, auto_model).from_pretrained(path, local_files_only=True).to(device).eval()
+        path = _local_dir(path)
+        try:
+            self.processor = transformers.AutoProcessor.from_pretrained(path, local_files_only=True)
+            self.model = getattr(transformers, auto_model).from_pretrained(path, local_files_only=True).to(device).eval()
+        except (OSError, ValueError) as error:
+            raise BackendSpecError(f"cannot load a {auto_model} with its processor from {path!r}: {error}") from None
 
 
 class GroundingDinoDetector(_Loaded):
@@ -113,8 +126,12 @@ class TransformersChatModel:
 
         self.torch = _torch()
         self.device, self.max_new_tokens = device, max_new_tokens
-        self.tokenizer = transformers.AutoTokenizer.from_pretrained(path, local_files_only=True)
-        self.model = transformers.AutoModelForCausalLM.from_pretrained(path, local_files_only=True).to(device).eval()
+        path = _local_dir(path)
+        try:
+            self.tokenizer = transformers.AutoTokenizer.from_pretrained(path, local_files_only=True)
+            self.model = transformers.AutoModelForCausalLM.from_pretrained(path, local_files_only=True).to(device).eval()
+        except (OSError, ValueError) as error:
+            raise BackendSpecError(f"cannot load a causal LM and tokenizer from {path!r}: {error}") from None
 
     def _prompt(self, messages: list[dict]) -> str:
         if getattr(self.tokenizer, "chat_template", None):
