@@ -99,6 +99,17 @@ def test_owl_detectors_and_gripper_locator_load_and_run(hf_dir):
     assert point is not None and len(point) == 2
 
 
+def test_sam_gripper_locator_refines_the_detector_box(hf_dir):
+    from ecot_jax.labeling.backends import FrameContext
+    from ecot_jax.labeling.backends.hf import OwlDetector, SamGripperLocator
+    from ecot_jax.testing.tiny_vision_models import save_tiny_owl, save_tiny_sam
+
+    owl, sam = save_tiny_owl(hf_dir / "owl_sam"), save_tiny_sam(hf_dir / "sam")
+    locator = SamGripperLocator(OwlDetector(str(owl)), str(sam), threshold=0.0)
+    point = locator.locate(IMAGE, FrameContext("d", "f", "0", 0))
+    assert point is not None and -IMAGE.shape[1] / 16 <= point[0] < IMAGE.shape[1]
+
+
 def test_grounding_dino_detector_loads_and_runs(hf_dir):
     from ecot_jax.labeling.backends.hf import GroundingDinoDetector
     from ecot_jax.testing.tiny_vision_models import save_tiny_grounding_dino

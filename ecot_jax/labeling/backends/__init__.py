@@ -4,6 +4,7 @@
     detectors (--detector, --gripper-detector):
       grounding-dino:path=DIR[,box_threshold=0.3,text_threshold=0.2,device=cpu]
       owlvit:path=DIR[,threshold=0.1]      owlv2:path=DIR[,threshold=0.1]
+      as --gripper-detector, any of them may add sam=DIR: the reference's SAM mask refinement
       synthetic-masks[:noise=2,miss=0.2,seed=0]          (synthetic-world test backend)
     scene describers (--vlm):
       hf-vlm:path=DIR[,max_new_tokens=64]  synthetic-caption       (synthetic-world test backend)
@@ -121,8 +122,16 @@ def make_backends(specs: BackendSpecs) -> Backends:
     cache: dict = {}
     objects = _detector(specs.detector, specs, cache)
     gripper_spec = specs.gripper_detector or specs.detector
-    gripper_source = objects if gripper_spec == specs.detector else _detector(gripper_spec, specs, cache)
-    gripper = gripper_source if hasattr(gripper_source, "locate") else BoxGripperLocator(gripper_source)
+    name, raw = parse_spec(gripper_spec)
+    sam = raw.pop("sam", None)
+    plain = name + (":" + ",".join(f"{k}={v}" for k, v in raw.items()) if raw else "")
+    gripper_source = objects if plain == specs.detector else _detector(plain, specs, cache)
+    if sam is not None:
+        from ecot_jax.labeling.backends.hf import SamGripperLocator
+
+        gripper = SamGripperLocator(gripper_source, sam)
+    else:
+        gripper = gripper_source if hasattr(gripper_source, "locate") else BoxGripperLocator(gripper_source)
 
     name, raw = parse_spec(specs.vlm)
     o = _Options(specs.vlm, raw)

@@ -145,3 +145,54 @@ class TransformersChatModel:
             ids = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False,
                                       pad_token_id=self.tokenizer.pad_token_id or self.tokenizer.eos_token_id)
         return self.tokenizer.decode(ids[0, inputs["input_ids"].shape[1]:], skip_special_tokens=True)
+
+
+def mask_point(mask: np.ndarray) -> tuple[float, float] | None:
+    """The reference's point of a gripper mask bool[H, W]: the mask pixel maximising u + v,
+    shifted by (-W/16, -H/24); None for an empty mask.
+
+    >>> m = np.zeros((48, 64), bool); m[10:20, 30:40] = True
+    >>> mask_point(m)
+    (35.0, 17.0)
+    """
+    rows, cols = np.nonzero(mask)
+    if rows.size == 0:
+        return None
+    best = int(np.argmax(rows + cols))
+    height, width = mask.shape
+    return float(cols[best] - width / 16), float(rows[best] - height / 24)
+
+
+class SamGripperLocator:
+    """The reference's gripper locator: the detector's best box for `query` prompts SAM for a
+    mask, reduced to a point by `mask_point` (an empty mask falls back to the box rule)."""
+
+    def __init__(self, detector, sam_path: str, query: str | None = None, threshold: float = 0.01,
+                 device: str = "cpu"):
+        import transformers
+
+        from ecot_jax.labeling.backends.base import GRIPPER_QUERY, BoxGripperLocator
+
+        self.torch = _torch()
+        self.boxes = BoxGripperLocator(detector, query or GRIPPER_QUERY, threshold)
+        self.device = device
+        path = _local_dir(sam_path)
+        try:
+            self.processor = transformers.AutoProcessor.from_pretrained(path, local_files_only=True)
+            self.model = transformers.SamModel.from_pretrained(path, local_files_only=True).to(device).eval()
+        except (OSError, ValueError) as error:
+            raise BackendSpecError(f"cannot load SAM from {path!r}: {error}") from None
+
+    def locate(self, image, context: FrameContext | None = None) -> tuple[float, float] | None:
+        found = [d for d in self.boxes.detector.detect(image, [self.boxes.query], context)
+                 if d.score >= self.boxes.threshold]
+        if not found:
+            return None
+        box = [round(float(v), 2) for v in max(found, key=lambda d: d.score).box]
+        inputs = self.processor(_pil(image), input_boxes=[[box]], return_tensors="pt").to(self.device)
+        with self.torch.no_grad():
+            outputs = self.model(**inputs, multimask_output=False)
+        masks = self.processor.image_processor.post_process_masks(
+            outputs.pred_masks.cpu(), inputs["original_sizes"].cpu(), inputs["reshaped_input_sizes"].cpu())
+        point = mask_point(np.asarray(masks[0][0, 0], bool))
+        return point if point is not None else self.boxes.locate(image, context)
