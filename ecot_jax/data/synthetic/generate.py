@@ -32,6 +32,7 @@ from ecot_jax.data.synthetic.vlm import row_texts, vlm_rows
 from ecot_jax.sim.cameras import (bridge_main_camera, camera_rng as _camera_rng, fractal_camera,
                                   taco_static_camera, taco_wrist_camera)
 from ecot_jax.sim.env import TabletopEnv, episode_cameras
+from ecot_jax.sim.world import Camera
 from ecot_jax.sim.expert import Episode, record_episode
 from ecot_jax.sim.tasks import sample_task
 
@@ -76,6 +77,24 @@ def _episodes(rng, count: int, seed: int, dataset: str) -> list[Episode]:
             for index in range(count)]
 
 
+def bridge_file_key(index: int) -> tuple[str, int]:
+    """`(file_path, episode_id)` of the bridge_orig episode at position `index` of the world."""
+    return f"/synthetic/bridge/scene_{index // EPISODES_PER_FILE:04d}.npy", index % EPISODES_PER_FILE
+
+
+def bridge_episode_table(manifest: dict) -> dict[tuple[str, str], tuple[Episode, Camera]]:
+    """Every bridge_orig episode of the world a manifest describes, re-recorded from its seed, with
+    its main camera: `{(file_path, episode_id): (episode, camera)}` (the labelling pipeline's
+    synthetic test backends read the world's ground truth through this)."""
+    seed, count = int(manifest["seed"]), int(manifest["sizes"]["bridge_episodes"])
+    bridge_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(4)[0])
+    table = {}
+    for index, episode in enumerate(_episodes(bridge_rng, count, seed, "bridge_orig")):
+        file_path, episode_id = bridge_file_key(index)
+        table[(file_path, str(episode_id))] = (episode, episode_cameras(episode.seed, episode.view)[0])
+    return table
+
+
 def _bridge_examples(seed, episodes, first_index: int, records: dict, texts: list, tick):
     for offset, episode in enumerate(episodes):
         index = first_index + offset
@@ -87,8 +106,7 @@ def _bridge_examples(seed, episodes, first_index: int, records: dict, texts: lis
             image_0.append(view.image)
             boxes.append(visible_boxes(view.labels, view.silhouette_area, objects))
             image_1.append(render_view(side, objects, gripper).image)
-        file_path = f"/synthetic/bridge/scene_{index // EPISODES_PER_FILE:04d}.npy"
-        episode_id = index % EPISODES_PER_FILE
+        file_path, episode_id = bridge_file_key(index)
         record = episode_record(episode, file_path=file_path, episode_id=episode_id,
                                 gripper_pixels=main.project(episode.poses[:, :3]),
                                 bboxes=boxes, caption=episode.scene.describe())

@@ -52,21 +52,9 @@ class SyntheticWorld:
         self._episodes = None
 
     def _build(self):
-        # The generator's own streams and layout (data/synthetic/generate.py): episodes in order,
-        # one camera stream per episode index, EPISODES_PER_FILE episodes per file_path.
-        from ecot_jax.data.synthetic import generate
-        from ecot_jax.data.synthetic.layout import EPISODES_PER_FILE
+        from ecot_jax.data.synthetic.generate import bridge_episode_table
 
-        seed = int(self.manifest["seed"])
-        count = int(self.manifest["sizes"]["bridge_episodes"])
-        stream = np.random.default_rng(np.random.SeedSequence(seed).spawn(4)[0])
-        episodes = generate._episodes(stream, count)
-        table = {}
-        for index, episode in enumerate(episodes):
-            camera = generate.bridge_main_camera(generate._camera_rng(seed, "bridge_orig", index))
-            key = (f"/synthetic/bridge/scene_{index // EPISODES_PER_FILE:04d}.npy", str(index % EPISODES_PER_FILE))
-            table[key] = (episode, camera)
-        return table
+        return bridge_episode_table(self.manifest)
 
     def episode(self, file_path: str, episode_id: str):
         """(scripted Episode, Camera) of one bridge episode."""
