@@ -172,10 +172,20 @@ class ECoTPolicy:
     def step(self, image: np.ndarray, instruction: str, *, rng: jax.Array | None = None) -> PolicyOutput:
         """One control step: `image: uint8[H, W, 3]` (resized to the model's size if needed)."""
         start = time.perf_counter()
-        prefix, source = self._choose_prefix(image, instruction)
+        prefix, source = self.begin_step(image, instruction)
         if rng is None:
             rng = jax.random.fold_in(jax.random.key(0), self.step_index)
         [generation] = self.generator.generate(np.asarray(image)[None], [instruction], [prefix], rng=rng)
+        return self.end_step(generation, source, instruction, start)
+
+    # `step` in two halves, so a caller (the batching server) can run many episodes' steps through
+    # one `generator.generate` call: begin each, generate all rows at once, end each.
+    def begin_step(self, image: np.ndarray, instruction: str) -> tuple[str, str]:
+        """The forced prefix of this episode's next step and its source ("full", "frozen", ...)."""
+        return self._choose_prefix(image, instruction)
+
+    def end_step(self, generation: Generation, source: str, instruction: str, start: float) -> PolicyOutput:
+        """Record `generation` (made with `begin_step`'s prefix) as this episode's step."""
         if isinstance(self.reuse, Freeze) and source in ("full", "corrected"):
             # A correction also becomes the chain that later frozen steps reuse.
             self._frozen_prefix = high_level_prefix(generation.chain_text)

@@ -1,66 +1,66 @@
-"""An HTTP policy server (stdlib `http.server`), so a robot or simulator in another process can act.
+"""An HTTP policy server, so robots or simulators in other processes can act (stdlib `http.server`).
 
-Wire format of every POST body: a 4-byte big-endian length, that many bytes of UTF-8 JSON, then
-(for `/act`) the image bytes: PNG (`"encoding": "png"`) or raw `uint8[H, W, 3]` (`"encoding": "raw"`
-with `"shape"`). Responses are JSON. Endpoints:
+The body format is `ecot_jax.client.wire` (shared with the client). Replies are JSON. Endpoints:
 
-    GET  /health                      {"unnorm_key", "reuse", "chain_layout", "steps"}
-    POST /act      {"instruction", "image": {"encoding", "shape"?}} + image bytes
-                   -> {"action", "normalized_action", "action_valid", "chain_text", "parsed", "source", "timings"}
-    POST /reset    {}                 new episode
-    POST /correct  {"text", "hold_steps", "scope"}
+    GET  /health       {"unnorm_key", "reuse", "chain_layout", "steps", "sessions", "batching", "auth"}
+    POST /act          {"instruction", "image": {"encoding", "shape"?}, "session"?} + image bytes
+                       -> {"action", "normalized_action", "action_ids", "action_valid", "chain_text",
+                           "parsed", "source", "timings", "batch_size", "problems"}
+    POST /act_batch    {"items": [{"instruction", "image": {..., "bytes"}, "session"?}, ...]} + the
+                       images back to back -> {"results": [one /act reply per item]}
+    POST /reset        {"session"?} or {"sessions": [...]}: new episodes
+    POST /correct      {"text", "hold_steps", "scope", "session"?}
 
-Requests are served one at a time (the policy is stateful). Run it with
+Sessions (default `"default"`) hold episode state; steps of different sessions that arrive within
+`--batch_window_ms` run as one batched generator call. Each connection is served by its own
+thread with a read deadline, so one slow, idle or dead client never stalls the others: a missing
+Content-Length is a 411, a bad one a 400, an oversized body a 413, a body that stops arriving a
+408. `--token` (or `$ECOT_SERVER_TOKEN`) requires `Authorization: Bearer <token>` on every request.
 
     python -m ecot_jax.inference.server --checkpoint ckpt/ecot-bridge --unnorm_key bridge_orig --port 8000
 
-and talk to it with `ecot_jax.inference.client.PolicyClient("http://127.0.0.1:8000")`.
+and `ecot_jax.client.http.PolicyClient("http://127.0.0.1:8000")` (or `RemotePolicy`) on the robot.
 """
 
 from __future__ import annotations
 
 import argparse
-import io
+import dataclasses
+import hmac
+import ipaddress
 import json
-import struct
+import os
+import socket
 import sys
 import threading
-from http.server import BaseHTTPRequestHandler, HTTPServer
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-import numpy as np
-from PIL import Image
-
+from ecot_jax.client import wire
+from ecot_jax.client.wire import WireError, pack_body, unpack_body  # noqa: F401  (re-exported for old callers)
 from ecot_jax.inference.policy import ECoTPolicy, PolicyOutput
 from ecot_jax.inference.reuse import Async, EveryStep, Freeze
+from ecot_jax.inference.serving import DEFAULT_SESSION, SessionPool, StepBatcher, StepRequest
 
-MAX_BODY_BYTES = 64 << 20
-
-
-def pack_body(header: dict, payload: bytes = b"") -> bytes:
-    data = json.dumps(header).encode()
-    return struct.pack(">I", len(data)) + data + payload
+TOKEN_ENV = "ECOT_SERVER_TOKEN"
+decode_image = wire.decode_image  # old name, kept for callers of the server module
 
 
-def unpack_body(body: bytes) -> tuple[dict, bytes]:
-    if len(body) < 4:
-        raise ValueError("request body is shorter than its 4-byte JSON length prefix")
-    (length,) = struct.unpack(">I", body[:4])
-    if 4 + length > len(body):
-        raise ValueError(f"request body announces {length} bytes of JSON but holds only {len(body) - 4}")
-    return json.loads(body[4:4 + length].decode()), body[4 + length:]
+@dataclasses.dataclass(frozen=True)
+class ServerLimits:
+    read_timeout_s: float = 10.0      # a request's headers and body must arrive within this
+    max_body_bytes: int = wire.MAX_BODY_BYTES
+    max_image_pixels: int = wire.MAX_IMAGE_PIXELS
+    max_instruction_chars: int = wire.MAX_INSTRUCTION_CHARS
+    max_connections: int = 64         # connections served at once; more get a 503 right away
+    max_batch_items: int = 256        # items of one /act_batch
+    step_timeout_s: float = 600.0     # a client waits at most this long for its policy step
 
 
-def decode_image(spec: dict, payload: bytes) -> np.ndarray:
-    """`uint8[H, W, 3]` from the request's image spec and bytes."""
-    encoding = spec.get("encoding")
-    if encoding == "png":
-        return np.asarray(Image.open(io.BytesIO(payload)).convert("RGB"))
-    if encoding == "raw":
-        shape = tuple(spec.get("shape", ()))
-        if len(shape) != 3 or shape[2] != 3 or int(np.prod(shape)) != len(payload):
-            raise ValueError(f"raw image: shape {list(shape)} does not describe {len(payload)} bytes of uint8[H, W, 3]")
-        return np.frombuffer(payload, np.uint8).reshape(shape)
-    raise ValueError(f"image encoding {encoding!r} is not 'png' or 'raw'")
+class HTTPError(Exception):
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
 
 
 def output_json(out: PolicyOutput) -> dict:
@@ -77,125 +77,336 @@ def output_json(out: PolicyOutput) -> dict:
     }
 
 
-class PolicyServer:
-    """Serves one `ECoTPolicy` over HTTP on `host:port` (port 0 picks a free one)."""
+class _Server(ThreadingHTTPServer):
+    daemon_threads = True
+    block_on_close = False
 
-    def __init__(self, policy: ECoTPolicy, host: str = "127.0.0.1", port: int = 0):
-        self.policy = policy
-        self.requests_served = 0
-        server = self
+    def __init__(self, address, handler, max_connections: int):
+        super().__init__(address, handler)
+        self._slots = threading.BoundedSemaphore(max_connections)
 
-        class Handler(BaseHTTPRequestHandler):
-            def log_message(self, format, *args):  # quiet: a robot loop calls this many times a second
+    def process_request(self, request, client_address):
+        if not self._slots.acquire(blocking=False):  # refuse at once rather than queue behind stuck clients
+            try:
+                body = json.dumps({"error": "server busy: too many open connections; retry"}).encode()
+                request.sendall(b"HTTP/1.0 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+                                b"Content-Length: %d\r\nConnection: close\r\n\r\n%s" % (len(body), body))
+            except OSError:
                 pass
+            self.shutdown_request(request)
+            return
+        super().process_request(request, client_address)
 
-            def _reply(self, status: int, payload: dict) -> None:
-                data = json.dumps(payload).encode()
-                self.send_response(status)
-                self.send_header("Content-Type", "application/json")
-                self.send_header("Content-Length", str(len(data)))
-                self.end_headers()
-                self.wfile.write(data)
-                server.requests_served += 1
+    def process_request_thread(self, request, client_address):
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._slots.release()
 
-            def do_GET(self):
-                if self.path != "/health":
-                    return self._reply(404, {"error": f"unknown path {self.path}; GET /health"})
-                self._reply(200, server.health())
 
-            def do_POST(self):
-                try:
-                    length = int(self.headers.get("Content-Length", "0"))
-                    if length > MAX_BODY_BYTES:
-                        raise ValueError(f"request of {length} bytes exceeds the {MAX_BODY_BYTES}-byte limit")
-                    header, payload = unpack_body(self.rfile.read(length))
-                    routes = {"/act": server.act, "/reset": server.reset, "/correct": server.correct}
-                    if self.path not in routes:
-                        return self._reply(404, {"error": f"unknown path {self.path}; POST one of {sorted(routes)}"})
-                    self._reply(200, routes[self.path](header, payload))
-                except (ValueError, KeyError, TypeError) as error:
-                    self._reply(400, {"error": f"{type(error).__name__}: {error}"})
-                except Exception as error:  # the policy failed: tell the robot instead of dropping the line
-                    self._reply(500, {"error": f"{type(error).__name__}: {error}"})
+class PolicyServer:
+    """Serves one `ECoTPolicy` (one session per client-chosen id) over HTTP on `host:port`
+    (port 0 picks a free one). `start()` serves in a background thread; `close()` stops."""
 
-        self.httpd = HTTPServer((host, port), Handler)
+    def __init__(self, policy: ECoTPolicy, host: str = "127.0.0.1", port: int = 0, *, token: str | None = None,
+                 batch_window_s: float = 0.005, max_batch: int = 32, max_sessions: int = 256,
+                 limits: ServerLimits = ServerLimits()):
+        self.policy, self.limits = policy, limits
+        self.token = token or None
+        self.pool = SessionPool(policy, max_sessions=max_sessions)
+        self.batcher = StepBatcher(self.pool, window_s=batch_window_s, max_batch=max_batch)
+        self.requests_served = 0  # answered requests, errors included
+        self._count_lock = threading.Lock()
+        handler = type("Handler", (_Handler,), {"app": self, "timeout": limits.read_timeout_s})
+        self.httpd = _Server((host, port), handler, limits.max_connections)
         self.host, self.port = self.httpd.server_address[:2]
         self._thread: threading.Thread | None = None
-        self._forever = False
 
     @property
     def url(self) -> str:
         return f"http://{self.host}:{self.port}"
 
+    def _count(self) -> None:
+        with self._count_lock:
+            self.requests_served += 1
+
     # -- endpoint logic ---------------------------------------------------------------------------
     def health(self) -> dict:
         p = self.policy
         return {"unnorm_key": p.unnorm_key, "reuse": repr(p.reuse), "chain_layout": p.generator.chain_layout,
-                "steps": p.step_index}
+                "steps": self.batcher.steps_served, "sessions": len(self.pool), "auth": self.token is not None,
+                "batching": {"window_ms": self.batcher.window_s * 1e3, "max_batch": self.batcher.max_batch,
+                             "batches_run": self.batcher.batches_run}}
+
+    def _step_request(self, item, payload: bytes, where: str) -> StepRequest:
+        if not isinstance(item, dict) or "instruction" not in item or "image" not in item:
+            keys = sorted(item) if isinstance(item, dict) else type(item).__name__
+            raise WireError(f"{where} needs 'instruction' and 'image' in its JSON, got {keys}")
+        instruction = wire.validate_instruction(item["instruction"], self.limits.max_instruction_chars)
+        session = wire.validate_session(item.get("session", DEFAULT_SESSION))
+        image = wire.decode_image(item["image"], payload, self.limits.max_image_pixels)
+        return StepRequest(session, image, instruction)
+
+    def _run_steps(self, requests: list[StepRequest]) -> list[dict]:
+        try:
+            self.batcher.submit(requests, timeout_s=self.limits.step_timeout_s)
+        except TimeoutError as error:
+            raise HTTPError(503, str(error)) from None
+        replies = []
+        for request in requests:
+            if request.error is not None:
+                error = request.error
+                raise HTTPError(500, f"the policy failed: {type(error).__name__}: {error}")
+            replies.append(dict(output_json(request.output), batch_size=request.batch_size))
+        return replies
 
     def act(self, header: dict, payload: bytes) -> dict:
-        if "instruction" not in header or "image" not in header:
-            raise KeyError(f"/act needs 'instruction' and 'image' in its JSON, got {sorted(header)}")
-        image = decode_image(header["image"], payload)
-        return output_json(self.policy.step(image, str(header["instruction"])))
+        [reply] = self._run_steps([self._step_request(header, payload, "/act")])
+        return reply
+
+    def act_batch(self, header: dict, payload: bytes) -> dict:
+        items = header.get("items")
+        if not isinstance(items, list) or not items:
+            raise WireError(f"/act_batch needs a non-empty list 'items', got {items!r:.60}")
+        if len(items) > self.limits.max_batch_items:
+            raise WireError(f"/act_batch got {len(items)} items, more than the limit of {self.limits.max_batch_items}")
+        specs = [item.get("image") if isinstance(item, dict) else None for item in items]
+        chunks = wire.split_payload(specs, payload)
+        requests = [self._step_request(item, chunk, f"/act_batch item {i}")
+                    for i, (item, chunk) in enumerate(zip(items, chunks))]
+        sessions = [r.session for r in requests]
+        if len(set(sessions)) != len(sessions):
+            raise WireError(f"/act_batch items need distinct sessions (one step per episode), got {sessions}")
+        return {"results": self._run_steps(requests)}
 
     def reset(self, header: dict, payload: bytes) -> dict:
-        self.policy.reset()
+        sessions = header.get("sessions", [header.get("session", DEFAULT_SESSION)])
+        if not isinstance(sessions, list):
+            raise WireError(f"/reset 'sessions' must be a list, got {sessions!r:.60}")
+        for session in [wire.validate_session(s) for s in sessions]:
+            self.pool.reset(session)
         return {"ok": True}
 
     def correct(self, header: dict, payload: bytes) -> dict:
-        self.policy.correct(header["text"], hold_steps=int(header["hold_steps"]), scope=header.get("scope", "chain"))
+        text, hold_steps = header.get("text"), header.get("hold_steps")
+        if not isinstance(text, str) or type(hold_steps) is not int:
+            raise WireError(f"/correct needs 'text' (a string) and 'hold_steps' (an integer), got "
+                            f"{type(text).__name__} and {type(hold_steps).__name__}")
+        scope = header.get("scope", "chain")
+        self.pool.correct(wire.validate_session(header.get("session", DEFAULT_SESSION)), text,
+                          hold_steps=hold_steps, scope=scope)  # ValueError on a bad chain or scope: a 400
         return {"ok": True}
 
     # -- running ----------------------------------------------------------------------------------
-    def serve(self, max_requests: int | None = None) -> None:
-        """Serve until `max_requests` were answered (forever when None)."""
-        if max_requests is None:
-            self._forever = True
-            self.httpd.serve_forever()
-            return
-        while self.requests_served < max_requests:
-            self.httpd.handle_request()
-
-    def start(self, max_requests: int | None = None) -> "PolicyServer":
+    def start(self) -> "PolicyServer":
         """Serve in a background thread."""
-        self._thread = threading.Thread(target=self.serve, args=(max_requests,), daemon=True)
+        self.batcher.start()
+        self._thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.1},
+                                        name="ecot-policy-server", daemon=True)
         self._thread.start()
         return self
 
+    def serve_forever(self) -> None:
+        self.batcher.start()
+        self.httpd.serve_forever(poll_interval=0.2)
+
     def close(self) -> None:
-        """Stop serving (a bounded `serve` stops by itself after its last request) and free the port."""
-        if self._forever:
-            self.httpd.shutdown()
+        """Stop serving and free the port (requests in flight get their answer or a 500)."""
+        self.httpd.shutdown()
         if self._thread is not None:
             self._thread.join(timeout=10)
         self.httpd.server_close()
+        self.batcher.close()
+        self.pool.close()
 
 
-def main(argv=None) -> int:
+class _Handler(BaseHTTPRequestHandler):
+    app: PolicyServer  # set on the per-server subclass
+    server_version = "ecot-jax-policy"
+
+    def log_message(self, format, *args):  # quiet: a robot loop calls this many times a second
+        pass
+
+    def _reply(self, status: int, payload: dict) -> None:
+        data = json.dumps(payload).encode()
+        try:
+            self.send_response(status)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(data)))
+            if status == 401:
+                self.send_header("WWW-Authenticate", 'Bearer realm="ecot-jax policy"')
+            if status >= 400:
+                self.send_header("Connection", "close")
+                self.close_connection = True
+            self.end_headers()
+            self.wfile.write(data)
+        except OSError:  # the client went away; nothing to tell it
+            self.close_connection = True
+        self.app._count()
+
+    def _authorize(self) -> None:
+        token = self.app.token
+        if token is None:
+            return
+        given = self.headers.get("Authorization", "")
+        expected = f"Bearer {token}"
+        if not hmac.compare_digest(given.encode("utf-8", "replace"), expected.encode("utf-8")):
+            raise HTTPError(401, "missing or wrong token: send the header 'Authorization: Bearer <token>' "
+                                 f"with the server's --token (or ${TOKEN_ENV})")
+
+    def _read_body(self) -> bytes:
+        if "chunked" in self.headers.get("Transfer-Encoding", "").lower():
+            raise HTTPError(411, "chunked bodies are not accepted; send a Content-Length")
+        declared = self.headers.get("Content-Length")
+        if declared is None:
+            raise HTTPError(411, "a POST needs a Content-Length header")
+        if not declared.strip().isdigit():
+            raise HTTPError(400, f"Content-Length {declared!r:.40} is not a non-negative integer")
+        length = int(declared)
+        if length > self.app.limits.max_body_bytes:
+            raise HTTPError(413, f"body of {length} bytes exceeds the {self.app.limits.max_body_bytes}-byte "
+                                 "limit (the server's --max_body_mb)")
+        # One deadline for the whole body, so a client trickling bytes cannot hold its thread forever.
+        deadline = time.monotonic() + self.app.limits.read_timeout_s
+        chunks, received = [], 0
+        while received < length:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise HTTPError(408, f"body incomplete after {self.app.limits.read_timeout_s} s: "
+                                     f"got {received} of {length} bytes")
+            self.connection.settimeout(left)
+            try:
+                chunk = self.rfile.read1(min(length - received, 1 << 20))
+            except (TimeoutError, socket.timeout):
+                raise HTTPError(408, f"body incomplete after {self.app.limits.read_timeout_s} s: "
+                                     f"got {received} of {length} bytes") from None
+            if not chunk:
+                raise HTTPError(400, f"body ended after {received} of its {length} bytes (Content-Length)")
+            chunks.append(chunk)
+            received += len(chunk)
+        return b"".join(chunks)
+
+    def _handle(self, method: str) -> None:
+        try:
+            self._authorize()
+            if method == "GET":
+                if self.path != "/health":
+                    raise HTTPError(404, f"unknown path {self.path!r:.80}; GET /health")
+                return self._reply(200, self.app.health())
+            routes = {"/act": self.app.act, "/act_batch": self.app.act_batch, "/reset": self.app.reset,
+                      "/correct": self.app.correct}
+            if self.path not in routes:
+                raise HTTPError(404, f"unknown path {self.path!r:.80}; POST one of {sorted(routes)}")
+            header, payload = unpack_body(self._read_body())
+            self._reply(200, routes[self.path](header, payload))
+        except HTTPError as error:
+            self._reply(error.status, {"error": str(error)})
+        except (ValueError, KeyError, TypeError) as error:  # WireError, a bad correction, ...
+            self._reply(400, {"error": f"{type(error).__name__}: {error}"})
+        except Exception as error:  # a bug: tell the robot instead of dropping the line
+            self._reply(500, {"error": f"{type(error).__name__}: {error}"})
+
+    def do_GET(self):
+        self._handle("GET")
+
+    def do_POST(self):
+        self._handle("POST")
+
+
+def is_loopback(host: str) -> bool:
+    """Whether `host` only listens on this machine.
+
+    >>> is_loopback("127.0.0.1"), is_loopback("localhost"), is_loopback("0.0.0.0"), is_loopback("::")
+    (True, True, False, False)
+    """
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def exposure_warning(host: str, token: str | None) -> str | None:
+    """What to tell the user about a non-loopback `host` (None on loopback)."""
+    if is_loopback(host):
+        return None
+    if token is None:
+        return (f"warning: listening on {host}: this server has no authentication; anyone who can reach the "
+                f"port can drive the robot. Pass --token (or set ${TOKEN_ENV}) and use a private network.")
+    return (f"warning: listening on {host} with a shared token, over plain HTTP (not encrypted); "
+            "keep it on a private network or behind TLS.")
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m ecot_jax.inference.server", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", required=True, help="checkpoint directory (ours or imported)")
-    parser.add_argument("--unnorm_key", default=None, help="dataset whose statistics un-normalise actions")
-    parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=int, default=8000)
-    parser.add_argument("--reuse", choices=("every_step", "freeze", "async"), default="every_step")
-    parser.add_argument("--freeze_every", type=int, default=5, help="steps between full chains with --reuse freeze")
-    parser.add_argument("--max_new_tokens", type=int, default=None)
-    parser.add_argument("--dtype", default=None, help="compute dtype override, e.g. float32 on CPU")
-    args = parser.parse_args(argv)
+    add = parser.add_argument
+    add("--checkpoint", required=True, help="checkpoint directory (ours or imported)")
+    add("--unnorm_key", default=None, help="dataset whose statistics un-normalise actions")
+    add("--host", default="127.0.0.1", help="address to listen on; anything but loopback prints a warning")
+    add("--port", type=int, default=8000, help="0 picks a free port (printed on start)")
+    add("--token", default=os.environ.get(TOKEN_ENV) or None,
+        help=f"shared token clients send as 'Authorization: Bearer <token>' (default ${TOKEN_ENV})")
+    add("--reuse", choices=("every_step", "freeze", "async"), default="every_step")
+    add("--freeze_every", type=int, default=5, help="steps between full chains with --reuse freeze")
+    add("--max_new_tokens", type=int, default=None)
+    add("--dtype", default=None, help="compute dtype override, e.g. float32 on CPU")
+    add("--batch_window_ms", type=float, default=5.0, help="how long a batch waits for more requests")
+    add("--max_batch", type=int, default=32, help="most policy steps in one generator call")
+    add("--max_sessions", type=int, default=256)
+    add("--read_timeout_s", type=float, default=ServerLimits.read_timeout_s)
+    add("--max_body_mb", type=float, default=ServerLimits.max_body_bytes / 2 ** 20)
+    add("--max_image_pixels", type=int, default=ServerLimits.max_image_pixels)
+    add("--max_instruction_chars", type=int, default=ServerLimits.max_instruction_chars)
+    add("--max_connections", type=int, default=ServerLimits.max_connections)
+    add("--debug", action="store_true", help="show tracebacks of errors")
+    return parser
+
+
+def serve(args: argparse.Namespace) -> int:
+    for name in ("max_batch", "max_sessions", "max_image_pixels", "max_instruction_chars", "max_connections"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.read_timeout_s <= 0 or args.max_body_mb <= 0:
+        raise ValueError(f"--read_timeout_s and --max_body_mb must be > 0, got {args.read_timeout_s} and "
+                         f"{args.max_body_mb}")
+    limits = ServerLimits(read_timeout_s=args.read_timeout_s, max_body_bytes=int(args.max_body_mb * 2 ** 20),
+                          max_image_pixels=args.max_image_pixels, max_instruction_chars=args.max_instruction_chars,
+                          max_connections=args.max_connections)
     reuse = {"every_step": EveryStep(), "freeze": Freeze(args.freeze_every), "async": Async()}[args.reuse]
     policy = ECoTPolicy.from_checkpoint(args.checkpoint, unnorm_key=args.unnorm_key, reuse=reuse,
                                         max_new_tokens=args.max_new_tokens, dtype=args.dtype)
-    server = PolicyServer(policy, args.host, args.port)
-    print(f"serving {args.checkpoint} (unnorm_key={policy.unnorm_key}) on {server.url}", file=sys.stderr)
+    server = PolicyServer(policy, args.host, args.port, token=args.token, batch_window_s=args.batch_window_ms / 1e3,
+                          max_batch=args.max_batch, max_sessions=args.max_sessions, limits=limits)
+    warning = exposure_warning(args.host, args.token)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
+    print(f"serving {args.checkpoint} (unnorm_key={policy.unnorm_key}) on {server.url}", file=sys.stderr, flush=True)
     try:
-        server.serve()
+        server.serve_forever()
     except KeyboardInterrupt:
         pass
     finally:
-        policy.close()
         server.close()
+        policy.close()
     return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_with_error_boundary(serve, args)
+
+
+def run_with_error_boundary(function, args) -> int:
+    """A user error (bad flag value, bad checkpoint) prints one `error:` line and exits 2;
+    `--debug` or `ECOT_DEBUG=1` shows the traceback. (Local stand-in for `ecot_jax.cli`'s boundary.)"""
+    try:
+        return function(args)
+    except (ValueError, FileNotFoundError, OSError) as error:
+        if args.debug or os.environ.get("ECOT_DEBUG"):
+            raise
+        print(f"error: {error}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
