@@ -48,7 +48,7 @@ def local_answers(demo, policy):
 
 @pytest.fixture(scope="module")
 def server(policy, local_answers):
-    server = PolicyServer(policy, "127.0.0.1", 0, batch_window_s=0.02, max_batch=8,
+    server = PolicyServer(policy, "127.0.0.1", 0, batch_window_s=0.02, max_batch=4, batch_sizes=(1, 4),
                           limits=ServerLimits(read_timeout_s=READ_TIMEOUT_S, max_body_bytes=4 << 20,
                                               max_image_pixels=512 * 512, max_instruction_chars=200)).start()
     yield server

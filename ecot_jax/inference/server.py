@@ -109,12 +109,12 @@ class PolicyServer:
     (port 0 picks a free one). `start()` serves in a background thread; `close()` stops."""
 
     def __init__(self, policy: ECoTPolicy, host: str = "127.0.0.1", port: int = 0, *, token: str | None = None,
-                 batch_window_s: float = 0.005, max_batch: int = 32, max_sessions: int = 256,
+                 batch_window_s: float = 0.005, max_batch: int = 32, batch_sizes=None, max_sessions: int = 256,
                  limits: ServerLimits = ServerLimits()):
         self.policy, self.limits = policy, limits
         self.token = token or None
         self.pool = SessionPool(policy, max_sessions=max_sessions)
-        self.batcher = StepBatcher(self.pool, window_s=batch_window_s, max_batch=max_batch)
+        self.batcher = StepBatcher(self.pool, window_s=batch_window_s, max_batch=max_batch, batch_sizes=batch_sizes)
         self.requests_served = 0  # answered requests, errors included
         self._count_lock = threading.Lock()
         handler = type("Handler", (_Handler,), {"app": self, "timeout": limits.read_timeout_s})
@@ -135,7 +135,7 @@ class PolicyServer:
         p = self.policy
         return {"unnorm_key": p.unnorm_key, "reuse": repr(p.reuse), "chain_layout": p.generator.chain_layout,
                 "steps": self.batcher.steps_served, "sessions": len(self.pool), "auth": self.token is not None,
-                "batching": {"window_ms": self.batcher.window_s * 1e3, "max_batch": self.batcher.max_batch,
+                "batching": {"window_ms": self.batcher.window_s * 1e3, "batch_sizes": list(self.batcher.batch_sizes),
                              "batches_run": self.batcher.batches_run}}
 
     def _step_request(self, item, payload: bytes, where: str) -> StepRequest:
@@ -353,6 +353,8 @@ def build_parser() -> argparse.ArgumentParser:
     add("--dtype", default=None, help="compute dtype override, e.g. float32 on CPU")
     add("--batch_window_ms", type=float, default=5.0, help="how long a batch waits for more requests")
     add("--max_batch", type=int, default=32, help="most policy steps in one generator call")
+    add("--batch_sizes", default=None,
+        help="comma-separated compiled batch sizes ending at --max_batch (default: powers of two)")
     add("--max_sessions", type=int, default=256)
     add("--read_timeout_s", type=float, default=ServerLimits.read_timeout_s)
     add("--max_body_mb", type=float, default=ServerLimits.max_body_bytes / 2 ** 20)
@@ -370,17 +372,23 @@ def serve(args: argparse.Namespace) -> int:
     if args.read_timeout_s <= 0 or args.max_body_mb <= 0:
         raise ValueError(f"--read_timeout_s and --max_body_mb must be > 0, got {args.read_timeout_s} and "
                          f"{args.max_body_mb}")
+    try:
+        batch_sizes = [int(n) for n in args.batch_sizes.split(",")] if args.batch_sizes else None
+    except ValueError:
+        raise ValueError(f"--batch_sizes {args.batch_sizes!r} is not a comma-separated list of integers") from None
+    if batch_sizes and (min(batch_sizes) < 1 or max(batch_sizes) != args.max_batch):
+        raise ValueError(f"--batch_sizes {args.batch_sizes} must be >= 1 and end at --max_batch {args.max_batch}")
     limits = ServerLimits(read_timeout_s=args.read_timeout_s, max_body_bytes=int(args.max_body_mb * 2 ** 20),
                           max_image_pixels=args.max_image_pixels, max_instruction_chars=args.max_instruction_chars,
                           max_connections=args.max_connections)
+    warning = exposure_warning(args.host, args.token)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
     reuse = {"every_step": EveryStep(), "freeze": Freeze(args.freeze_every), "async": Async()}[args.reuse]
     policy = ECoTPolicy.from_checkpoint(args.checkpoint, unnorm_key=args.unnorm_key, reuse=reuse,
                                         max_new_tokens=args.max_new_tokens, dtype=args.dtype)
     server = PolicyServer(policy, args.host, args.port, token=args.token, batch_window_s=args.batch_window_ms / 1e3,
-                          max_batch=args.max_batch, max_sessions=args.max_sessions, limits=limits)
-    warning = exposure_warning(args.host, args.token)
-    if warning:
-        print(warning, file=sys.stderr, flush=True)
+                          max_batch=args.max_batch, batch_sizes=batch_sizes, max_sessions=args.max_sessions, limits=limits)
     print(f"serving {args.checkpoint} (unnorm_key={policy.unnorm_key}) on {server.url}", file=sys.stderr, flush=True)
     try:
         server.serve_forever()

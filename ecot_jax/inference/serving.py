@@ -94,24 +94,39 @@ class SessionPool:
             self._sessions.clear()
 
 
-def padded_batch_size(rows: int, max_batch: int) -> int:
-    """The compiled batch size that serves `rows` requests: the next power of two, capped.
+def default_batch_sizes(max_batch: int) -> tuple[int, ...]:
+    """Powers of two below `max_batch`, then `max_batch`: the sizes a batch is padded to.
 
-    >>> [padded_batch_size(n, 32) for n in (1, 2, 3, 5, 8, 9, 32)], padded_batch_size(5, 6)
-    ([1, 2, 4, 8, 8, 16, 32], 6)
+    >>> default_batch_sizes(32), default_batch_sizes(6)
+    ((1, 2, 4, 8, 16, 32), (1, 2, 4, 6))
     """
-    size = 1
-    while size < rows:
-        size *= 2
-    return min(size, max_batch)
+    sizes = [1]
+    while sizes[-1] * 2 < max_batch:
+        sizes.append(sizes[-1] * 2)
+    return tuple(sorted(set(sizes + [max_batch])))
+
+
+def padded_batch_size(rows: int, batch_sizes: Sequence[int]) -> int:
+    """The smallest compiled batch size that holds `rows` requests.
+
+    >>> [padded_batch_size(n, (1, 2, 4, 8)) for n in (1, 2, 3, 5, 8)]
+    [1, 2, 4, 8, 8]
+    """
+    return min(size for size in batch_sizes if size >= rows)
 
 
 class StepBatcher:
     """A worker thread that turns queued `StepRequest`s into batched generator calls."""
 
-    def __init__(self, pool: SessionPool, *, window_s: float = 0.005, max_batch: int = 32):
+    def __init__(self, pool: SessionPool, *, window_s: float = 0.005, max_batch: int = 32,
+                 batch_sizes: Sequence[int] | None = None):
         if max_batch < 1:
             raise ValueError(f"StepBatcher: max_batch must be >= 1, got {max_batch}")
+        # Every size compiles its own programs: a few sizes bound the compiles, padding the rest.
+        self.batch_sizes = tuple(sorted(set(batch_sizes))) if batch_sizes else default_batch_sizes(max_batch)
+        if self.batch_sizes[0] < 1 or self.batch_sizes[-1] != max_batch:
+            raise ValueError(f"StepBatcher: batch_sizes {self.batch_sizes} must be >= 1 and end at max_batch "
+                             f"{max_batch}")
         if not 0 <= window_s <= 1:
             raise ValueError(f"StepBatcher: window_s must be within [0, 1] seconds, got {window_s}")
         self.pool, self.window_s, self.max_batch = pool, window_s, max_batch
@@ -190,7 +205,7 @@ class StepBatcher:
             start = time.perf_counter()
             states = [self.pool.get(request.session) for request in batch]
             plans = [state.begin_step(request.image, request.instruction) for state, request in zip(states, batch)]
-            size = padded_batch_size(len(batch), self.max_batch)
+            size = padded_batch_size(len(batch), self.batch_sizes)
             rows = list(range(len(batch))) + [len(batch) - 1] * (size - len(batch))  # pad by repeating a row
             generator = self.pool.policy.generator
             rng = jax.random.fold_in(jax.random.key(0), self.batches_run)

@@ -1,0 +1,92 @@
+"""The closed loop across processes: a policy server on the demo checkpoint in one process, the
+JAX-free robot side (client, `RemotePolicy`, runtime, env) in another with jax, flax, orbax,
+tensorflow, transformers and torch made unimportable; its actions and chains equal the local
+policy's on the same episodes."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from ecot_jax.client.protocols import BatchPolicy, PolicyAct
+from ecot_jax.client.runtime import EpisodeSpec, run_episodes
+from ecot_jax.inference.policy import ECoTPolicy
+from ecot_jax.testing.random_checkpoint import demo_checkpoint
+from ecot_jax.testing.server_process import ServerProcess
+from ecot_jax.testing.stand_in_env import PointReachEnv, ScriptedReacher
+
+EPISODES = [EpisodeSpec(seed) for seed in range(3)]
+MAX_STEPS = 2
+MAX_NEW_TOKENS = 160
+
+ROBOT_SIDE = textwrap.dedent("""
+    import importlib.abc, json, sys
+
+    BLOCKED = {"jax", "jaxlib", "flax", "orbax", "tensorflow", "transformers", "torch"}
+
+    class Blocker(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] in BLOCKED:
+                raise ImportError(f"{name} is blocked: the robot side must not need it")
+            return None
+
+    sys.meta_path.insert(0, Blocker())
+    from ecot_jax.client.http import PolicyClient
+    from ecot_jax.client.remote import RemotePolicy
+    from ecot_jax.client.runtime import EpisodeSpec, run_episodes
+    from ecot_jax.testing.stand_in_env import PointReachEnv
+
+    url, max_steps = sys.argv[1], int(sys.argv[2])
+    assert PolicyClient(url).health()["chain_layout"] == "released"
+    results = run_episodes([PointReachEnv(), PointReachEnv()], RemotePolicy(url, encoding="raw"),
+                           [EpisodeSpec(seed) for seed in range(3)], max_steps=max_steps)
+    loaded = sorted(name for name in sys.modules if name.split(".")[0] in BLOCKED)
+    print(json.dumps({"loaded": loaded, "results": [
+        {"seed": r.seed, "steps": r.steps, "reason": r.reason, "chains": r.chains,
+         "actions": [a.tolist() for a in r.actions]} for r in results]}))
+""")
+
+
+class LocalPolicy:
+    """A `BatchPolicy` of one `ECoTPolicy` episode per slot, stepped one at a time."""
+
+    def __init__(self, policy: ECoTPolicy):
+        self.policy, self.slots = policy, {}
+
+    def reset(self, slots):
+        for slot in slots:
+            self.slots[slot] = self.policy.with_options()
+
+    def act(self, slots, observations):
+        outs = [self.slots[s].step(o.image_0, o.instruction) for s, o in zip(slots, observations)]
+        return [PolicyAct(action=o.action, chain_text=o.chain_text, action_valid=o.action_valid) for o in outs]
+
+
+def test_runtime_steps_envs_with_any_batch_policy():
+    results = run_episodes([PointReachEnv(max_steps=30)] * 1, ScriptedReacher(), EPISODES, max_steps=30)
+    assert [r.seed for r in results] == [0, 1, 2] and all(r.success and r.reason == "success" for r in results)
+    assert isinstance(ScriptedReacher(), BatchPolicy)
+    capped = run_episodes([PointReachEnv(max_steps=50)], ScriptedReacher(max_step_m=0.001), EPISODES[:1], max_steps=2)
+    assert capped[0].steps == 2 and capped[0].reason == "timeout" and not capped[0].success
+
+
+def test_remote_policy_through_a_server_process_equals_the_local_policy():
+    directory, _ = demo_checkpoint()
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [os.getcwd(), os.environ.get("PYTHONPATH")])))
+    with ServerProcess(directory, "--max_new_tokens", str(MAX_NEW_TOKENS), "--unnorm_key", "bridge_orig",
+                       "--batch_window_ms", "50", "--max_batch", "2", env=env) as server:
+        robot = subprocess.run([sys.executable, "-c", ROBOT_SIDE, server.url, str(MAX_STEPS)], capture_output=True,
+                               text=True, timeout=600, env=env)
+    assert robot.returncode == 0, robot.stderr[-3000:]
+    remote = json.loads(robot.stdout.strip().splitlines()[-1])
+    assert remote["loaded"] == []
+    policy = ECoTPolicy.from_checkpoint(directory, unnorm_key="bridge_orig", max_new_tokens=MAX_NEW_TOKENS)
+    local = run_episodes([PointReachEnv(), PointReachEnv()], LocalPolicy(policy), EPISODES, max_steps=MAX_STEPS)
+    assert [r["steps"] for r in remote["results"]] == [r.steps for r in local] == [MAX_STEPS] * 3
+    for theirs, ours in zip(remote["results"], local):
+        assert theirs["chains"] == ours.chains and all(chain.startswith("TASK:") for chain in ours.chains)
+        np.testing.assert_array_equal(np.array(theirs["actions"], np.float32), np.stack(ours.actions))
