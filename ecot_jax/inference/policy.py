@@ -1,8 +1,9 @@
 """`ECoTPolicy`: image + instruction -> reasoning chain, parsed fields and the real-units action.
 
 Owns loading a policy from a checkpoint directory (our training runs and imported OpenVLA/ECoT
-checkpoints share one layout), choosing the dataset statistics (`unnorm_key`), the reasoning-reuse
-modes (`EveryStep`, `Freeze`, `Async`) and human correction of the chain.
+checkpoints share one layout), choosing the dataset statistics (`unnorm_key`), per-env episode
+state for many envs stepped in lockstep (`step_batch`), the reasoning-reuse modes (`EveryStep`,
+`Freeze`, `Async`, carried out by their planners in `reuse.py`) and human correction of the chain.
 
 >>> policy = ECoTPolicy.from_checkpoint("ckpt/ecot-bridge", unnorm_key="bridge_orig", reuse=Freeze(5))
 >>> out = policy.step(image, "put the carrot on the plate")       # image: uint8[H, W, 3]
@@ -17,14 +18,14 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-from typing import Any
+from typing import Any, Sequence
 
 import jax
 import numpy as np
 
 from ecot_jax.data.normalization import unnormalize_actions
 from ecot_jax.inference.generation import ChainGenerator, Generation, high_level_prefix
-from ecot_jax.inference.reuse import Async, BackgroundReasoner, EveryStep, Freeze, ReuseMode
+from ecot_jax.inference.reuse import BackgroundReasoner, EveryStep, Plan, ReuseMode, padded_batch
 from ecot_jax.inference.sampler import Sampler
 from ecot_jax.inference.samplers import Greedy, SamplingRule
 from ecot_jax.text.chains import ParsedChain, Tag
@@ -62,23 +63,35 @@ def select_norm_stats(norm_stats: dict | None, unnorm_key: str | None, where: st
     return unnorm_key, norm_stats[unnorm_key]
 
 
+@dataclasses.dataclass
+class _Slot:
+    """One env's episode state (the reuse mode's memory is the planner's, keyed by the same slot)."""
+
+    step_index: int = 0
+    correction: tuple[str, int] | None = None  # (forced prefix, steps left)
+    last_output: PolicyOutput | None = None
+    last_instruction: str | None = None
+
+
 class ECoTPolicy:
-    """A stateful robot policy for one episode at a time (`reset()` between episodes)."""
+    """A stateful robot policy for one episode at a time (`reset()` between episodes), or for many
+    envs in lockstep: `step_batch(slots, images, instructions)` advances every slot's episode with
+    one batched sampler call; `step(image, instruction)` is the same path with one slot (slot 0).
+    Each slot has its own step counter, correction and reuse memory (frozen chain, background chain).
+    """
 
     def __init__(self, generator: ChainGenerator, norm_stats: dict, *, reuse: ReuseMode = EveryStep(),
-                 unnorm_key: str | None = None, normalization: str = "bounds_q99",
-                 async_generator: ChainGenerator | None = None, where: str = "the policy"):
+                 unnorm_key: str | None = None, normalization: str = "bounds_q99", where: str = "the policy"):
         self.generator = generator
         self.norm_stats, self.where = norm_stats, where
         self.unnorm_key, self.action_stats = select_norm_stats(norm_stats, unnorm_key, where)
         self.normalization = normalization
         self.reuse = reuse
-        if isinstance(reuse, (Freeze, Async)) and not generator.reasoning:
+        self._planner = reuse.planner(generator)
+        if self._planner.requires_reasoning and not generator.reasoning:
+            self._planner.close()
             raise ValueError(f"reuse mode {reuse} needs a reasoning checkpoint; {where} has chain_layout 'none'")
-        if isinstance(reuse, Async) and async_generator is None:
-            raise ValueError("reuse=Async() needs async_generator= (a second ChainGenerator); from_checkpoint builds one")
-        self._async_generator = async_generator
-        self._background: BackgroundReasoner | None = None
+        self._slots: dict[int, _Slot] = {}
         self.reset()
 
     # -- construction ---------------------------------------------------------------------------
@@ -94,42 +107,48 @@ class ECoTPolicy:
         """
         generator, meta = load_generator(directory, step=step, rule=rule, max_new_tokens=max_new_tokens,
                                          dtype=dtype, eos_in_action=eos_in_action)
-        second = generator.second_instance() if isinstance(reuse, Async) else None
-        return cls(generator, meta.get("norm_stats"), reuse=reuse, unnorm_key=unnorm_key, async_generator=second,
+        return cls(generator, meta.get("norm_stats"), reuse=reuse, unnorm_key=unnorm_key,
                    where=f"checkpoint {directory}")
 
     def with_options(self, *, reuse: ReuseMode | None = None, unnorm_key: str | None = None) -> "ECoTPolicy":
         """A new policy (fresh episode state) on the same model and compiled programs."""
         reuse = self.reuse if reuse is None else reuse
-        second = self.generator.second_instance() if isinstance(reuse, Async) else None
         return ECoTPolicy(self.generator, self.norm_stats, reuse=reuse, unnorm_key=unnorm_key or self.unnorm_key,
-                          normalization=self.normalization, async_generator=second, where=self.where)
+                          normalization=self.normalization, where=self.where)
 
     # -- episode state --------------------------------------------------------------------------
-    def reset(self) -> None:
-        """Forget the episode: step counter, frozen chain, corrections, background chains."""
-        self.step_index = 0
-        self._frozen_prefix: str | None = None
-        self._correction: tuple[str, int] | None = None  # (forced prefix, steps left)
-        self.last_output: PolicyOutput | None = None
-        self.last_instruction: str | None = None
-        if self._background is not None:
-            self._background.close()
-            self._background = None
-        if isinstance(self.reuse, Async):
-            self._background = BackgroundReasoner(self._async_generator)
+    def reset(self, slots: Sequence[int] | None = None) -> None:
+        """Forget the episode of each slot in `slots` (default: every slot): step counter, frozen
+        chain, corrections, background chains."""
+        for slot in list(self._slots) if slots is None else slots:
+            self._slots.pop(slot, None)
+            self._planner.reset(slot)
 
     def close(self) -> None:
-        if self._background is not None:
-            self._background.close()
-            self._background = None
+        self._planner.close()
+
+    def _slot(self, slot: int) -> _Slot:
+        return self._slots.setdefault(slot, _Slot())
+
+    @property
+    def step_index(self) -> int:
+        """Steps taken in slot 0's episode (the single-env view)."""
+        return self._slot(0).step_index
+
+    @property
+    def last_output(self) -> PolicyOutput | None:
+        return self._slot(0).last_output
+
+    @property
+    def last_instruction(self) -> str | None:
+        return self._slot(0).last_instruction
 
     @property
     def background(self) -> BackgroundReasoner | None:
-        return self._background
+        return self._planner.background
 
-    def correct(self, text: str, *, hold_steps: int, scope: str = "chain") -> None:
-        """Human correction: force `text` for the next `hold_steps` steps.
+    def correct(self, text: str, *, hold_steps: int, scope: str = "chain", slot: int = 0) -> None:
+        """Human correction: force `text` for the next `hold_steps` steps of `slot`.
 
         `scope="chain"`: `text` is a whole chain (`TASK: ... GRIPPER POSITION: [...]`); only the
         action is generated. `scope="high_level"`: `text` is (or starts with) the high-level part;
@@ -148,43 +167,55 @@ class ECoTPolicy:
             prefix = f"{text} {Tag.ACTION.value}"
         else:
             prefix = high_level_prefix(text) or f"{text} {Tag.MOVE_REASONING.value}"
-        self._correction = (prefix, int(hold_steps))
+        self._slot(slot).correction = (prefix, int(hold_steps))
 
     # -- acting ---------------------------------------------------------------------------------
-    def _choose_prefix(self, image: np.ndarray, instruction: str) -> tuple[str, str]:
-        full = self.generator.full_prefix
-        if isinstance(self.reuse, Async):
-            self._background.observe(image, instruction)  # also while a correction is held
-        if self._correction is not None:
-            prefix, left = self._correction
-            self._correction = (prefix, left - 1) if left > 1 else None
-            return prefix, "corrected"
-        if isinstance(self.reuse, Freeze):
-            if self._frozen_prefix is None or self.reuse.regenerate(self.step_index):
-                return full, "full"
-            return self._frozen_prefix, "frozen"
-        if isinstance(self.reuse, Async):
-            latest = self._background.latest(instruction)
-            prefix = None if latest is None else high_level_prefix(latest.chain_text)
-            return (full, "full") if prefix is None else (prefix, "async")
-        return full, "full"
+    def _plan(self, slot: int, image: np.ndarray, instruction: str) -> Plan:
+        state = self._slot(slot)
+        plan = self._planner.plan(slot, state.step_index, image, instruction, self.generator.full_prefix)
+        if state.correction is not None:
+            prefix, left = state.correction
+            state.correction = (prefix, left - 1) if left > 1 else None
+            return Plan(prefix, "corrected")
+        return plan
 
-    def step(self, image: np.ndarray, instruction: str, *, rng: jax.Array | None = None) -> PolicyOutput:
+    def step(self, image: np.ndarray, instruction: str, *, rng: jax.Array | None = None, slot: int = 0) -> PolicyOutput:
         """One control step: `image: uint8[H, W, 3]` (resized to the model's size if needed)."""
-        start = time.perf_counter()
-        prefix, source = self._choose_prefix(image, instruction)
-        if rng is None:
-            rng = jax.random.fold_in(jax.random.key(0), self.step_index)
-        [generation] = self.generator.generate(np.asarray(image)[None], [instruction], [prefix], rng=rng)
-        if isinstance(self.reuse, Freeze) and source in ("full", "corrected"):
-            # A correction also becomes the chain that later frozen steps reuse.
-            self._frozen_prefix = high_level_prefix(generation.chain_text)
-        elif isinstance(self.reuse, Async) and source == "full":
-            self._background.offer(instruction, generation)
-        output = self._output(generation, source, start)
-        self.step_index += 1
-        self.last_output, self.last_instruction = output, instruction
+        [output] = self.step_batch([slot], [image], [instruction], rng=rng)
         return output
+
+    def step_batch(self, slots: Sequence[int], images: Sequence[np.ndarray], instructions: Sequence[str], *,
+                   rng: jax.Array | None = None) -> list[PolicyOutput]:
+        """One control step of each slot's episode, all through one batched sampler call.
+
+        The batch is padded (repeating the last row) to a power of two so that a shrinking set of
+        live episodes reuses a few compiled programs. The default `rng` folds the first slot's step
+        index into key 0 (only sampling rules other than greedy read it).
+        """
+        if not len(slots) == len(images) == len(instructions):
+            raise ValueError(f"step_batch: {len(slots)} slots, {len(images)} images and {len(instructions)} "
+                             "instructions; they must match")
+        if len(set(slots)) != len(slots):
+            raise ValueError(f"step_batch: slots must be distinct, got {list(slots)}")
+        if not slots:
+            return []
+        start = time.perf_counter()
+        plans = [self._plan(slot, image, instruction) for slot, image, instruction in zip(slots, images, instructions)]
+        if rng is None:
+            rng = jax.random.fold_in(jax.random.key(0), self._slot(slots[0]).step_index)
+        rows = list(range(len(slots)))
+        rows += [rows[-1]] * (padded_batch(len(rows)) - len(rows))
+        generations = self._planner.generate(self.generator, [images[i] for i in rows], [instructions[i] for i in rows],
+                                             [plans[i] for i in rows], rng=rng)
+        outputs = []
+        for slot, instruction, plan, generation in zip(slots, instructions, plans, generations):
+            self._planner.record(slot, instruction, plan, generation)
+            output = self._output(generation, plan.source, start)
+            state = self._slot(slot)
+            state.step_index += 1
+            state.last_output, state.last_instruction = output, instruction
+            outputs.append(output)
+        return outputs
 
     def _output(self, generation: Generation, source: str, start: float) -> PolicyOutput:
         sample = self.generator.last_sample
@@ -193,6 +224,7 @@ class ECoTPolicy:
             chain_text=generation.chain_text, parsed=generation.parsed, action=action,
             normalized_action=generation.normalized_action, action_ids=generation.action_ids,
             action_valid=generation.action_valid, source=source, forced_prefix=generation.forced_prefix,
+            # Times are the whole batched call's, shared by its rows.
             timings={"prefill_s": sample.prefill_s, "decode_s": sample.decode_s,
                      "total_s": time.perf_counter() - start, "tokens": float(generation.num_tokens)},
             generation=generation,

@@ -1,13 +1,23 @@
-"""Reasoning-reuse modes of `ECoTPolicy` and the background reasoner of the async mode.
+"""Reasoning-reuse modes of `ECoTPolicy` and the planners that carry them out for many slots.
 
 - `EveryStep()`: a full chain from `TASK:` at every step (the ECoT paper's default).
 - `Freeze(every=5)`: a full chain every `every` steps; in between the previous chain's high-level
   part (everything before ` MOVE REASONING:`) is forced and only the rest is generated.
-- `Async()`: a second generator in a background thread keeps producing full chains from the
-  newest observation; each foreground step forces the newest chain's high-level part.
+- `Async()`: a background thread keeps producing full chains from the newest observation of every
+  slot (one batched call for all of them); each foreground step forces the newest chain's
+  high-level part. Timing-dependent, hence not reproducible step for step.
+
+A mode is a frozen config; `mode.planner(generator)` builds its `Planner`, which holds the per-slot
+memory (a frozen chain, a background reasoner) of a policy that acts for many envs at once. Each
+step the policy asks `plan(slot, ...)` for every slot, makes one batched `generate` call (a
+planner may replace it, e.g. to verify a draft chain), then hands each result to `record`. A new
+mode is a new config class with a `planner` method and a `Planner` subclass; the policy is unchanged.
 
 >>> Freeze(every=5).regenerate(step_index=10), Freeze(every=5).regenerate(step_index=11)
 (True, False)
+>>> planner = Freeze(every=2).planner(generator=None)
+>>> planner.plan(slot=0, step_index=0, image=None, instruction="t", full_prefix="TASK:")
+Plan(prefix='TASK:', source='full')
 """
 
 from __future__ import annotations
@@ -15,14 +25,52 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from typing import Sequence
 
 import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What one slot forces this step, and why (`PolicyOutput.source`)."""
+
+    prefix: str
+    source: str  # "full" | "frozen" | "async" | "corrected" | a new mode's own
+
+
+class Planner:
+    """Per-slot reuse state of one policy. The base class is `EveryStep`'s: always a full chain."""
+
+    requires_reasoning = False  # modes that reuse a chain need a reasoning checkpoint
+
+    def reset(self, slot: int) -> None:
+        """Forget `slot`'s episode."""
+
+    def plan(self, slot: int, step_index: int, image: np.ndarray, instruction: str, full_prefix: str) -> Plan:
+        return Plan(full_prefix, "full")
+
+    def generate(self, generator, images: np.ndarray, instructions: Sequence[str], plans: Sequence[Plan], *, rng=None):
+        """One batched call for all slots of this step (override to generate differently)."""
+        return generator.generate(images, instructions, [p.prefix for p in plans], rng=rng)
+
+    def record(self, slot: int, instruction: str, plan: Plan, generation) -> None:
+        """`generation` was made for `slot` with `plan` (also when a correction overrode the plan)."""
+
+    @property
+    def background(self) -> "BackgroundReasoner | None":
+        return None
+
+    def close(self) -> None:
+        """Stop threads; the planner is not used afterwards."""
 
 
 @dataclasses.dataclass(frozen=True)
 class EveryStep:
     def regenerate(self, step_index: int) -> bool:
         return True
+
+    def planner(self, generator) -> Planner:
+        return Planner()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,21 +84,91 @@ class Freeze:
     def regenerate(self, step_index: int) -> bool:
         return step_index % self.every == 0
 
+    def planner(self, generator) -> Planner:
+        return FreezePlanner(self)
+
+
+class FreezePlanner(Planner):
+    requires_reasoning = True
+
+    def __init__(self, mode: Freeze):
+        self.mode = mode
+        self._frozen: dict[int, str | None] = {}
+
+    def reset(self, slot: int) -> None:
+        self._frozen.pop(slot, None)
+
+    def plan(self, slot, step_index, image, instruction, full_prefix) -> Plan:
+        frozen = self._frozen.get(slot)
+        if frozen is None or self.mode.regenerate(step_index):
+            return Plan(full_prefix, "full")
+        return Plan(frozen, "frozen")
+
+    def record(self, slot, instruction, plan, generation) -> None:
+        from ecot_jax.inference.generation import high_level_prefix
+
+        if plan.source in ("full", "corrected"):  # a correction also becomes the chain later steps reuse
+            self._frozen[slot] = high_level_prefix(generation.chain_text)
+
 
 @dataclasses.dataclass(frozen=True)
 class Async:
     """Foreground steps force the high-level part of the newest background chain."""
 
+    def planner(self, generator) -> Planner:
+        if generator is None:
+            raise ValueError("reuse=Async() needs a ChainGenerator for its background thread")
+        return AsyncPlanner(generator.second_instance())
+
+
+class AsyncPlanner(Planner):
+    requires_reasoning = True
+
+    def __init__(self, background_generator):
+        self._background = BackgroundReasoner(background_generator)
+
+    def reset(self, slot: int) -> None:
+        self._background.forget(slot)
+
+    def plan(self, slot, step_index, image, instruction, full_prefix) -> Plan:
+        from ecot_jax.inference.generation import high_level_prefix
+
+        self._background.observe(image, instruction, slot=slot)  # also while a correction is held
+        latest = self._background.latest(instruction, slot=slot)
+        prefix = None if latest is None else high_level_prefix(latest.chain_text)
+        return Plan(full_prefix, "full") if prefix is None else Plan(prefix, "async")
+
+    def record(self, slot, instruction, plan, generation) -> None:
+        if plan.source == "full":
+            self._background.offer(instruction, generation, slot=slot)
+
+    @property
+    def background(self) -> "BackgroundReasoner":
+        return self._background
+
+    def close(self) -> None:
+        self._background.close()
+
 
 ReuseMode = EveryStep | Freeze | Async
 
 
-class BackgroundReasoner:
-    """A thread that regenerates full chains from the newest observation with its own generator.
+def padded_batch(rows: int) -> int:
+    """Rows a batch is padded to (powers of two), so shrinking batches reuse few compiled programs.
 
-    `observe` hands over the newest (image, instruction); `latest(instruction)` returns the newest
-    finished `Generation` made for that instruction (None before the first one). JAX arrays are
-    immutable, so both threads may read the same params.
+    >>> [padded_batch(n) for n in (1, 2, 3, 5, 16, 17)]
+    [1, 2, 4, 8, 16, 32]
+    """
+    return 1 << max(0, int(rows) - 1).bit_length()
+
+
+class BackgroundReasoner:
+    """A thread that regenerates full chains from the newest observation of each slot with its own
+    generator, all pending slots in one batched call.
+
+    `observe` hands over a slot's newest (image, instruction); `latest(instruction, slot)` returns
+    the newest finished `Generation` made for that slot and instruction (None before the first).
+    JAX arrays are immutable, so both threads may read the same params.
     """
 
     def __init__(self, generator):
@@ -58,29 +176,36 @@ class BackgroundReasoner:
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._observation: tuple[np.ndarray, str, int] | None = None
-        self._latest: dict[str, object] = {}
-        self._version = 0
+        self._pending: dict[int, tuple[np.ndarray, str, int]] = {}  # slot -> (image, instruction, epoch)
+        self._epoch: dict[int, int] = {}  # bumped by forget(), so a chain of an ended episode is dropped
+        self._latest: dict[tuple[int, str], object] = {}
         self.chains_generated = 0
         self.error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="ecot-async-reasoner", daemon=True)
         self._thread.start()
 
-    def observe(self, image: np.ndarray, instruction: str) -> None:
+    def observe(self, image: np.ndarray, instruction: str, *, slot: int = 0) -> None:
         with self._lock:
-            self._version += 1
-            self._observation = (np.array(image, copy=True), instruction, self._version)
+            self._pending[slot] = (np.array(image, copy=True), instruction, self._epoch.get(slot, 0))
         self._wake.set()
 
-    def latest(self, instruction: str):
+    def latest(self, instruction: str, *, slot: int = 0):
         self._raise_if_failed()
         with self._lock:
-            return self._latest.get(instruction)
+            return self._latest.get((slot, instruction))
 
-    def offer(self, instruction: str, generation) -> None:
+    def offer(self, instruction: str, generation, *, slot: int = 0) -> None:
         """Record a chain generated elsewhere (the foreground's first full chain)."""
         with self._lock:
-            self._latest.setdefault(instruction, generation)
+            self._latest.setdefault((slot, instruction), generation)
+
+    def forget(self, slot: int) -> None:
+        """A new episode in `slot`: drop its pending observation and its chains."""
+        with self._lock:
+            self._pending.pop(slot, None)
+            self._epoch[slot] = self._epoch.get(slot, 0) + 1
+            for key in [k for k in self._latest if k[0] == slot]:
+                del self._latest[key]
 
     def wait_for_new(self, count: int, timeout_s: float = 60.0) -> bool:
         """Blocks until at least `count` chains were generated in the background (tests, benchmarks)."""
@@ -105,15 +230,21 @@ class BackgroundReasoner:
                 self._wake.wait(timeout=0.05)
                 self._wake.clear()
                 with self._lock:
-                    observation = self._observation
-                if observation is None or self._stop.is_set():
+                    pending, self._pending = self._pending, {}
+                if not pending or self._stop.is_set():
                     continue
-                image, instruction, version = observation
-                [generation] = self.generator.generate(image[None], [instruction], [self.generator.full_prefix])
+                slots = sorted(pending)
+                rows = slots + [slots[-1]] * (padded_batch(len(slots)) - len(slots))
+                generations = self.generator.generate([pending[s][0] for s in rows],
+                                                      [pending[s][1] for s in rows],
+                                                      [self.generator.full_prefix] * len(rows))
                 with self._lock:
-                    self._latest[instruction] = generation
-                    self.chains_generated += 1
-                    newer = self._version != version
+                    for slot, generation in zip(slots, generations):
+                        _, instruction, epoch = pending[slot]
+                        if epoch == self._epoch.get(slot, 0):
+                            self._latest[(slot, instruction)] = generation
+                    self.chains_generated += len(slots)
+                    newer = bool(self._pending)
                 if newer:  # keep going while the foreground keeps stepping
                     self._wake.set()
         except BaseException as error:  # surfaced to the foreground by latest()
