@@ -12,8 +12,9 @@ import textwrap
 import numpy as np
 import pytest
 
-from ecot_jax.client.protocols import BatchPolicy, PolicyAct
+from ecot_jax.client.protocols import BatchPolicy
 from ecot_jax.client.runtime import EpisodeSpec, run_episodes
+from ecot_jax.inference.batch_policy import LocalBatchPolicy
 from ecot_jax.inference.policy import ECoTPolicy
 from ecot_jax.testing.random_checkpoint import demo_checkpoint
 from ecot_jax.testing.server_process import ServerProcess
@@ -51,21 +52,6 @@ ROBOT_SIDE = textwrap.dedent("""
 """)
 
 
-class LocalPolicy:
-    """A `BatchPolicy` of one `ECoTPolicy` episode per slot, stepped one at a time."""
-
-    def __init__(self, policy: ECoTPolicy):
-        self.policy, self.slots = policy, {}
-
-    def reset(self, slots):
-        for slot in slots:
-            self.slots[slot] = self.policy.with_options()
-
-    def act(self, slots, observations):
-        outs = [self.slots[s].step(o.image_0, o.instruction) for s, o in zip(slots, observations)]
-        return [PolicyAct(action=o.action, chain_text=o.chain_text, action_valid=o.action_valid) for o in outs]
-
-
 def test_runtime_steps_envs_with_any_batch_policy():
     results = run_episodes([PointReachEnv(max_steps=30)] * 1, ScriptedReacher(), EPISODES, max_steps=30)
     assert [r.seed for r in results] == [0, 1, 2] and all(r.success and r.reason == "success" for r in results)
@@ -85,7 +71,7 @@ def test_remote_policy_through_a_server_process_equals_the_local_policy():
     remote = json.loads(robot.stdout.strip().splitlines()[-1])
     assert remote["loaded"] == []
     policy = ECoTPolicy.from_checkpoint(directory, unnorm_key="bridge_orig", max_new_tokens=MAX_NEW_TOKENS)
-    local = run_episodes([PointReachEnv(), PointReachEnv()], LocalPolicy(policy), EPISODES, max_steps=MAX_STEPS)
+    local = run_episodes([PointReachEnv(), PointReachEnv()], LocalBatchPolicy(policy), EPISODES, max_steps=MAX_STEPS)
     assert [r["steps"] for r in remote["results"]] == [r.steps for r in local] == [MAX_STEPS] * 3
     for theirs, ours in zip(remote["results"], local):
         assert theirs["chains"] == ours.chains and all(chain.startswith("TASK:") for chain in ours.chains)

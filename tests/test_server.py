@@ -48,7 +48,7 @@ def local_answers(demo, policy):
 
 @pytest.fixture(scope="module")
 def server(policy, local_answers):
-    server = PolicyServer(policy, "127.0.0.1", 0, batch_window_s=0.02, max_batch=4, batch_sizes=(1, 4),
+    server = PolicyServer(policy, "127.0.0.1", 0, batch_window_s=0.02, max_batch=4,
                           limits=ServerLimits(read_timeout_s=READ_TIMEOUT_S, max_body_bytes=4 << 20,
                                               max_image_pixels=512 * 512, max_instruction_chars=200)).start()
     yield server
@@ -132,7 +132,7 @@ def test_client_gets_the_same_answer_as_the_local_policy(demo, server, local_ans
     assert png.correct(edited, hold_steps=1, scope="chain")["ok"]
     corrected = png.act(examples[0].image, examples[0].instruction)
     assert corrected["source"] == "corrected" and corrected["parsed"]["move"] == "move right"
-    assert png.reset()["ok"] and server.pool.get("t-equal").step_index == 0
+    assert png.reset()["ok"] and server.pool.step_index("t-equal") == 0
 
 
 def test_concurrent_clients_are_batched_and_get_their_own_answers(demo, server, local_answers):
@@ -179,7 +179,7 @@ def test_sessions_keep_their_own_episode_state(demo, policy):
         assert b.act(example.image, example.instruction)["source"] == "full"    # b's own episode
         b.reset()
         assert a.act(example.image, example.instruction)["source"] == "frozen"  # untouched by b's reset
-        assert server.pool.get("a").step_index == 3 and server.pool.get("b").step_index == 0
+        assert server.pool.step_index("a") == 3 and server.pool.step_index("b") == 0
     finally:
         server.close()
 

@@ -2,7 +2,8 @@
 
 Env slot `i` is the server session `<prefix>-<i>` (the prefix is random per `RemotePolicy`, so two
 runtimes on one server never share episodes); each `act` is one `/act_batch` request, which the
-server runs as one batched generator call.
+server runs as one batched generator call. A reply without a decodable action becomes
+`action_valid=False` with a zero action, as the protocol says (the same as `LocalBatchPolicy`).
 
     policy = RemotePolicy("http://gpu-box:8000", token=os.environ["ECOT_SERVER_TOKEN"])
     policy.reset([0, 1])
@@ -13,6 +14,8 @@ from __future__ import annotations
 
 import uuid
 from typing import Sequence
+
+import numpy as np
 
 from ecot_jax.client.http import PolicyClient
 from ecot_jax.client.protocols import Observation, PolicyAct
@@ -37,6 +40,14 @@ class RemotePolicy:
             return []
         replies = self.client.act_batch([o.image_0 for o in observations], [o.instruction for o in observations],
                                         [self.session(s) for s in slots])
-        return [PolicyAct(action=r["action"], chain_text=r["chain_text"], action_valid=bool(r["action_valid"]),
-                          tokens=int(r["timings"].get("tokens", 0)),
-                          timings=dict(r["timings"], batch_size=r.get("batch_size", 0))) for r in replies]
+        return [_policy_act(reply) for reply in replies]
+
+
+def _policy_act(reply: dict) -> PolicyAct:
+    """A server reply as the protocol's `PolicyAct` (a zero action where none was decodable)."""
+    action = np.asarray(reply["action"], np.float32).reshape(-1)
+    valid = bool(reply["action_valid"]) and action.shape == (7,) and bool(np.isfinite(action).all())
+    timings = {k: float(v) for k, v in reply.get("timings", {}).items() if k != "tokens"}
+    return PolicyAct(action=action if valid else np.zeros(7, np.float32), chain_text=str(reply["chain_text"]),
+                     action_valid=valid, tokens=int(reply.get("timings", {}).get("tokens", 0)),
+                     timings=dict(timings, batch_size=float(reply.get("batch_size", 0))))

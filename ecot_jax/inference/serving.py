@@ -1,10 +1,10 @@
-"""Batched serving: many clients' policy steps through one `ChainGenerator` call.
+"""Batched serving: many clients' policy steps through one `ECoTPolicy.step_batch` call.
 
-`SessionPool` keeps one episode state (an `ECoTPolicy` sharing the loaded model and its compiled
-programs) per client-chosen session id, so stateful reuse modes (freeze, async, corrections) stay
+`SessionPool` maps each client-chosen session id to a slot of one `ECoTPolicy` (its per-slot
+episode state: step counter, frozen or background chain, correction), so stateful reuse modes stay
 per robot. `StepBatcher` collects the requests that arrive within a short window (`window_s`, a
-few ms) into one batch, padded to a power-of-two size so only a handful of programs compile, and
-runs it as one `generate` call: sessions in every-step mode and sessions reusing a frozen chain
+few ms) into one batch and runs it as one `step_batch` call (one sampler call, padded to a power
+of two so only a few programs compile): every-step sessions and sessions reusing a frozen chain
 batch together (each row has its own forced prefix). One session never has two steps in one
 batch: its second request waits for the next batch, so each episode's steps stay in order.
 
@@ -27,6 +27,7 @@ import jax
 import numpy as np
 
 from ecot_jax.inference.policy import ECoTPolicy, PolicyOutput
+from ecot_jax.inference.reuse import padded_batch
 
 DEFAULT_SESSION = "default"
 
@@ -43,11 +44,12 @@ class StepRequest:
 
 
 class SessionPool:
-    """Episode state per session id; the least recently used session is dropped beyond `max_sessions`.
+    """Session ids -> slots of one `ECoTPolicy` (`step_batch`); the least recently used session
+    is dropped beyond `max_sessions`.
 
-    The `default` session is `policy` itself (so `policy.step_index` is what a single-robot
-    client sees); others are `policy.with_options()` copies made on first use. `lock` guards every
-    state change: the batcher holds it while a batch runs, `reset`/`correct` take it in between.
+    The `default` session is slot 0 (so `policy.step_index` is what a single-robot client sees).
+    `lock` guards every state change: the batcher holds it while a batch runs, `reset`/`correct`
+    take it in between.
     """
 
     def __init__(self, policy: ECoTPolicy, max_sessions: int = 256):
@@ -55,78 +57,63 @@ class SessionPool:
             raise ValueError(f"SessionPool: max_sessions must be >= 1, got {max_sessions}")
         self.policy, self.max_sessions = policy, max_sessions
         self.lock = threading.RLock()
-        self._sessions: collections.OrderedDict[str, ECoTPolicy] = collections.OrderedDict()
+        self._slots: collections.OrderedDict[str, int] = collections.OrderedDict()
+        self._free: list[int] = []
+        self._next_slot = 1
         self.evicted = 0
 
-    def get(self, session: str) -> ECoTPolicy:
+    def slot(self, session: str) -> int:
+        """The policy slot of `session`; a new episode on first use."""
         with self.lock:
-            if session in self._sessions:
-                self._sessions.move_to_end(session)
-                return self._sessions[session]
-            while len(self._sessions) >= self.max_sessions:
-                old, state = self._sessions.popitem(last=False)
-                if state is not self.policy:
-                    state.close()
+            if session in self._slots:
+                self._slots.move_to_end(session)
+                return self._slots[session]
+            while len(self._slots) >= self.max_sessions:
+                old, slot = self._slots.popitem(last=False)
+                self.policy.reset([slot])
+                if slot:
+                    self._free.append(slot)
                 self.evicted += 1
                 print(f"warning: session {old!r} dropped (more than --max_sessions={self.max_sessions} sessions); "
                       "its next step starts a new episode", file=sys.stderr, flush=True)
-            state = self.policy if session == DEFAULT_SESSION else self.policy.with_options()
-            if state is self.policy:
-                state.reset()
-            self._sessions[session] = state
-            return state
+            if session == DEFAULT_SESSION:
+                slot = 0
+            elif self._free:
+                slot = self._free.pop()
+            else:
+                slot, self._next_slot = self._next_slot, self._next_slot + 1
+            self.policy.reset([slot])
+            self._slots[session] = slot
+            return slot
+
+    def step_index(self, session: str) -> int:
+        """Steps taken in `session`'s episode."""
+        with self.lock:
+            return self.policy._slot(self.slot(session)).step_index
 
     def reset(self, session: str) -> None:
         with self.lock:
-            self.get(session).reset()
+            self.policy.reset([self.slot(session)])
 
     def correct(self, session: str, text: str, *, hold_steps: int, scope: str) -> None:
         with self.lock:
-            self.get(session).correct(text, hold_steps=hold_steps, scope=scope)
+            self.policy.correct(text, hold_steps=hold_steps, scope=scope, slot=self.slot(session))
 
     def __len__(self) -> int:
-        return len(self._sessions)
+        return len(self._slots)
 
     def close(self) -> None:
         with self.lock:
-            for state in self._sessions.values():
-                state.close()
-            self._sessions.clear()
-
-
-def default_batch_sizes(max_batch: int) -> tuple[int, ...]:
-    """Powers of two below `max_batch`, then `max_batch`: the sizes a batch is padded to.
-
-    >>> default_batch_sizes(32), default_batch_sizes(6)
-    ((1, 2, 4, 8, 16, 32), (1, 2, 4, 6))
-    """
-    sizes = [1]
-    while sizes[-1] * 2 < max_batch:
-        sizes.append(sizes[-1] * 2)
-    return tuple(sorted(set(sizes + [max_batch])))
-
-
-def padded_batch_size(rows: int, batch_sizes: Sequence[int]) -> int:
-    """The smallest compiled batch size that holds `rows` requests.
-
-    >>> [padded_batch_size(n, (1, 2, 4, 8)) for n in (1, 2, 3, 5, 8)]
-    [1, 2, 4, 8, 8]
-    """
-    return min(size for size in batch_sizes if size >= rows)
+            self.policy.reset(list(self._slots.values()))
+            self._slots.clear()
 
 
 class StepBatcher:
     """A worker thread that turns queued `StepRequest`s into batched generator calls."""
 
-    def __init__(self, pool: SessionPool, *, window_s: float = 0.005, max_batch: int = 32,
-                 batch_sizes: Sequence[int] | None = None):
+    def __init__(self, pool: SessionPool, *, window_s: float = 0.005, max_batch: int = 32):
         if max_batch < 1:
             raise ValueError(f"StepBatcher: max_batch must be >= 1, got {max_batch}")
-        # Every size compiles its own programs: a few sizes bound the compiles, padding the rest.
-        self.batch_sizes = tuple(sorted(set(batch_sizes))) if batch_sizes else default_batch_sizes(max_batch)
-        if self.batch_sizes[0] < 1 or self.batch_sizes[-1] != max_batch:
-            raise ValueError(f"StepBatcher: batch_sizes {self.batch_sizes} must be >= 1 and end at max_batch "
-                             f"{max_batch}")
         if not 0 <= window_s <= 1:
             raise ValueError(f"StepBatcher: window_s must be within [0, 1] seconds, got {window_s}")
         self.pool, self.window_s, self.max_batch = pool, window_s, max_batch
@@ -202,17 +189,12 @@ class StepBatcher:
 
     def _run_batch(self, batch: list[StepRequest]) -> None:
         with self.pool.lock:
-            start = time.perf_counter()
-            states = [self.pool.get(request.session) for request in batch]
-            plans = [state.begin_step(request.image, request.instruction) for state, request in zip(states, batch)]
-            size = padded_batch_size(len(batch), self.batch_sizes)
-            rows = list(range(len(batch))) + [len(batch) - 1] * (size - len(batch))  # pad by repeating a row
-            generator = self.pool.policy.generator
+            slots = [self.pool.slot(request.session) for request in batch]
             rng = jax.random.fold_in(jax.random.key(0), self.batches_run)
-            generations = generator.generate([batch[i].image for i in rows], [batch[i].instruction for i in rows],
-                                             [plans[i][0] for i in rows], rng=rng)
-            for request, state, (_, source), generation in zip(batch, states, plans, generations):
-                request.output = state.end_step(generation, source, request.instruction, start)
-                request.batch_size = size
+            outputs = self.pool.policy.step_batch(slots, [r.image for r in batch], [r.instruction for r in batch],
+                                                  rng=rng)
+            size = padded_batch(len(batch))
+            for request, output in zip(batch, outputs):
+                request.output, request.batch_size = output, size
             self.batches_run += 1
             self.steps_served += len(batch)
