@@ -1,0 +1,195 @@
+"""Policy steps/s at batch 1, 8 and 32: the in-process batched generator, and concurrent HTTP
+clients of a policy server running in its own process (the server batches them).
+
+    python bench/serving.py [--checkpoint DIR] [--sizes 1,8,32] [--repeats 3] [--max_new_tokens 160] [--json]
+
+Without `--checkpoint` the memorised demo checkpoint (`ecot_jax.testing.random_checkpoint
+.demo_checkpoint`: the small model, 56 px images) is built in a subprocess. Rows are ragged and
+mixed: instructions of different lengths, half the rows generating a full chain from `TASK:` and
+half only the low-level part after a frozen high-level prefix (as `--reuse freeze` does), so
+chain lengths differ within a batch.
+
+1. in-process: `ChainGenerator.generate` on B rows (a subprocess of its own); steps/s = B / the
+   call's wall time (tokenising, towers, decode, parsing), after one untimed warm-up per size;
+   median and range over `--repeats` calls.
+2. HTTP: `python -m ecot_jax.inference.server --reuse freeze --freeze_every 2` in its own process;
+   B client threads (this process, JAX-free), each its own session, each stepping in a loop;
+   steps/s = steps answered / wall time of a round of `--http_steps` steps per client, after
+   warm-up batches of every padded size; median and range over `--repeats` rounds.
+Prints a table, or one JSON object with `--json`; nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+INSTRUCTIONS = ("put the cup in the bowl", "open the drawer",
+                "pick up the small red block and put it in the blue bowl on the left",
+                "move the cup", "put the green ball into the bowl that is nearest to the plate",
+                "open the top drawer of the cabinet slowly")
+
+
+def observations(count: int, image_size: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    images = rng.integers(0, 256, (count, image_size, image_size, 3), dtype=np.uint8)
+    return images, [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(count)]
+
+
+def summary(values: list[float]) -> dict:
+    return {"median": statistics.median(values), "min": min(values), "max": max(values), "n": len(values)}
+
+
+# -- 1. the in-process batched generator (runs in a subprocess) ----------------------------------
+def run_in_process(args) -> dict:
+    from ecot_jax.inference.generation import high_level_prefix
+    from ecot_jax.inference.policy import ECoTPolicy
+
+    policy = ECoTPolicy.from_checkpoint(args.checkpoint, max_new_tokens=args.max_new_tokens, unnorm_key=args.unnorm_key)
+    generator = policy.generator
+    images, instructions = observations(max(args.sizes), generator.image_size)
+    # Frozen prefixes: the high-level part of each row's own full chain.
+    full = generator.generate(images[:1], instructions[:1], [generator.full_prefix])
+    frozen = high_level_prefix(full[0].chain_text) or generator.full_prefix
+    out = {}
+    for size in args.sizes:
+        prefixes = [generator.full_prefix if i % 2 == 0 else frozen for i in range(size)]
+        generator.generate(images[:size], instructions[:size], prefixes)  # warm-up: compiles
+        rates, tokens = [], []
+        for _ in range(args.repeats):
+            began = time.perf_counter()
+            generations = generator.generate(images[:size], instructions[:size], prefixes)
+            rates.append(size / (time.perf_counter() - began))
+            tokens.append(float(np.mean([g.num_tokens for g in generations])))
+        out[str(size)] = dict(summary(rates), mean_tokens_per_row=statistics.median(tokens),
+                              max_tokens_per_row=max(g.num_tokens for g in generations),
+                              min_tokens_per_row=min(g.num_tokens for g in generations))
+    return out
+
+
+# -- 2. concurrent HTTP clients of a server process ----------------------------------------------
+def run_http(args) -> dict:
+    from ecot_jax.client.http import PolicyClient
+    from ecot_jax.testing.server_process import ServerProcess
+
+    flags = ["--reuse", "freeze", "--freeze_every", "2", "--max_batch", str(max(args.sizes)),
+             "--batch_window_ms", str(args.window_ms), "--max_new_tokens", str(args.max_new_tokens)]
+    if args.unnorm_key:
+        flags += ["--unnorm_key", args.unnorm_key]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [ROOT, os.environ.get("PYTHONPATH")])))
+    with ServerProcess(args.checkpoint, *flags, env=env) as server:
+        client = PolicyClient(server.url, encoding="raw")
+        size = client.health()
+        images, instructions = observations(max(args.sizes), args.image_size)
+        # Warm-up: every padded batch size, a full then a frozen step (compiles both prompt buckets).
+        warm = 1
+        while warm <= max(args.sizes):
+            sessions = [f"warm-{warm}-{i}" for i in range(warm)]
+            for _ in range(2):
+                client.act_batch(list(images[:warm]), instructions[:warm], sessions)
+            warm *= 2
+        out = {}
+        for clients in args.sizes:
+            rates, batch_sizes = [], []
+            for repeat in range(args.repeats + 1):  # the first round is a warm-up
+                errors, served = [], []
+
+                def loop(index):
+                    one = PolicyClient(server.url, encoding="raw", session=f"c{clients}-{repeat}-{index}")
+                    try:
+                        for step in range(args.http_steps):
+                            reply = one.act(images[index], instructions[index])
+                            served.append(reply["batch_size"])
+                    except Exception as error:  # reported below
+                        errors.append(error)
+
+                threads = [threading.Thread(target=loop, args=(i,)) for i in range(clients)]
+                began = time.perf_counter()
+                for thread in threads:
+                    thread.start()
+                for thread in threads:
+                    thread.join()
+                elapsed = time.perf_counter() - began
+                if errors:
+                    raise RuntimeError(f"{len(errors)} client errors, first: {errors[0]}")
+                if repeat:
+                    rates.append(len(served) / elapsed)
+                    batch_sizes.extend(served)
+            out[str(clients)] = dict(summary(rates), mean_padded_batch=float(np.mean(batch_sizes)))
+        out["server"] = size
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", default=None)
+    parser.add_argument("--unnorm_key", default="bridge_orig")
+    parser.add_argument("--sizes", default="1,8,32")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--http_steps", type=int, default=3, help="steps per client per timed round")
+    parser.add_argument("--max_new_tokens", type=int, default=160)
+    parser.add_argument("--window_ms", type=float, default=5.0)
+    parser.add_argument("--image_size", type=int, default=56, help="client frame size (the demo model's own)")
+    parser.add_argument("--only", choices=("in_process", "http"), default=None)
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--_phase", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    args.sizes = [int(n) for n in args.sizes.split(",")]
+    if args._phase == "checkpoint":
+        from ecot_jax.testing.random_checkpoint import demo_checkpoint
+
+        print(demo_checkpoint()[0])
+        return 0
+    if args._phase == "in_process":
+        print(json.dumps(run_in_process(args)))
+        return 0
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [ROOT, os.environ.get("PYTHONPATH")])),
+               JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
+    me = [sys.executable, os.path.abspath(__file__)]
+    if args.checkpoint is None:
+        made = subprocess.run(me + ["--_phase", "checkpoint"], capture_output=True, text=True, env=env, check=True)
+        args.checkpoint = made.stdout.strip().splitlines()[-1]
+    result = {"checkpoint": args.checkpoint, "max_new_tokens": args.max_new_tokens, "repeats": args.repeats,
+              "window_ms": args.window_ms, "cpus": os.cpu_count(), "load_average": os.getloadavg()}
+    if args.only in (None, "in_process"):
+        flags = ["--checkpoint", args.checkpoint, "--sizes", ",".join(map(str, args.sizes)), "--repeats",
+                 str(args.repeats), "--max_new_tokens", str(args.max_new_tokens), "--unnorm_key", args.unnorm_key]
+        done = subprocess.run(me + ["--_phase", "in_process", *flags], capture_output=True, text=True, env=env)
+        if done.returncode:
+            sys.stderr.write(done.stderr[-3000:])
+            return done.returncode
+        result["in_process_steps_per_s"] = json.loads(done.stdout.strip().splitlines()[-1])
+    if args.only in (None, "http"):
+        result["http_steps_per_s"] = run_http(args)
+    for key in ("in_process_steps_per_s", "http_steps_per_s"):
+        if key in result and "1" in result[key] and "8" in result[key]:
+            result[key.replace("steps_per_s", "batch8_over_batch1")] = \
+                result[key]["8"]["median"] / result[key]["1"]["median"]
+    result["load_average_after"] = os.getloadavg()
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    for key, title in (("in_process_steps_per_s", "in-process generator"), ("http_steps_per_s", "HTTP clients")):
+        if key not in result:
+            continue
+        print(f"{title}: policy steps/s (median [min, max] of {args.repeats})")
+        for size in args.sizes:
+            row = result[key][str(size)]
+            print(f"  batch {size:>3}: {row['median']:8.2f}  [{row['min']:.2f}, {row['max']:.2f}]")
+    print(json.dumps({k: v for k, v in result.items() if "over" in k or k.startswith("load")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
