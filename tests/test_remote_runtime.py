@@ -15,12 +15,12 @@ import pytest
 from ecot_jax.client.protocols import BatchPolicy
 from ecot_jax.client.runtime import EpisodeSpec, run_episodes
 from ecot_jax.inference.batch_policy import LocalBatchPolicy
-from ecot_jax.inference.policy import ECoTPolicy
+from ecot_jax.testing.demo_policy import demo_policy
 from ecot_jax.testing.random_checkpoint import demo_checkpoint
 from ecot_jax.testing.server_process import ServerProcess
 from ecot_jax.testing.stand_in_env import PointReachEnv, ScriptedReacher
 
-EPISODES = [EpisodeSpec(seed) for seed in range(3)]
+EPISODES = [EpisodeSpec(seed) for seed in range(4)]  # 2 envs: every step is a batch of 2
 MAX_STEPS = 2
 MAX_NEW_TOKENS = 160
 
@@ -44,7 +44,7 @@ ROBOT_SIDE = textwrap.dedent("""
     url, max_steps = sys.argv[1], int(sys.argv[2])
     assert PolicyClient(url).health()["chain_layout"] == "released"
     results = run_episodes([PointReachEnv(), PointReachEnv()], RemotePolicy(url, encoding="raw"),
-                           [EpisodeSpec(seed) for seed in range(3)], max_steps=max_steps)
+                           [EpisodeSpec(seed) for seed in range(4)], max_steps=max_steps)
     loaded = sorted(name for name in sys.modules if name.split(".")[0] in BLOCKED)
     print(json.dumps({"loaded": loaded, "results": [
         {"seed": r.seed, "steps": r.steps, "reason": r.reason, "chains": r.chains,
@@ -54,7 +54,7 @@ ROBOT_SIDE = textwrap.dedent("""
 
 def test_runtime_steps_envs_with_any_batch_policy():
     results = run_episodes([PointReachEnv(max_steps=30)] * 1, ScriptedReacher(), EPISODES, max_steps=30)
-    assert [r.seed for r in results] == [0, 1, 2] and all(r.success and r.reason == "success" for r in results)
+    assert [r.seed for r in results] == [0, 1, 2, 3] and all(r.success and r.reason == "success" for r in results)
     assert isinstance(ScriptedReacher(), BatchPolicy)
     capped = run_episodes([PointReachEnv(max_steps=50)], ScriptedReacher(max_step_m=0.001), EPISODES[:1], max_steps=2)
     assert capped[0].steps == 2 and capped[0].reason == "timeout" and not capped[0].success
@@ -70,9 +70,9 @@ def test_remote_policy_through_a_server_process_equals_the_local_policy():
     assert robot.returncode == 0, robot.stderr[-3000:]
     remote = json.loads(robot.stdout.strip().splitlines()[-1])
     assert remote["loaded"] == []
-    policy = ECoTPolicy.from_checkpoint(directory, unnorm_key="bridge_orig", max_new_tokens=MAX_NEW_TOKENS)
+    policy = demo_policy(max_new_tokens=MAX_NEW_TOKENS)
     local = run_episodes([PointReachEnv(), PointReachEnv()], LocalBatchPolicy(policy), EPISODES, max_steps=MAX_STEPS)
-    assert [r["steps"] for r in remote["results"]] == [r.steps for r in local] == [MAX_STEPS] * 3
+    assert [r["steps"] for r in remote["results"]] == [r.steps for r in local] == [MAX_STEPS] * 4
     for theirs, ours in zip(remote["results"], local):
         assert theirs["chains"] == ours.chains and all(chain.startswith("TASK:") for chain in ours.chains)
         np.testing.assert_array_equal(np.array(theirs["actions"], np.float32), np.stack(ours.actions))

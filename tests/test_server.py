@@ -15,9 +15,9 @@ from PIL import Image
 
 from ecot_jax.client import wire
 from ecot_jax.client.http import PolicyClient, PolicyServerError
-from ecot_jax.inference.policy import ECoTPolicy
 from ecot_jax.inference.reuse import Freeze
 from ecot_jax.inference.server import PolicyServer, ServerLimits, exposure_warning, main
+from ecot_jax.testing.demo_policy import demo_policy
 from ecot_jax.testing.random_checkpoint import demo_checkpoint
 
 READ_TIMEOUT_S = 1.5
@@ -30,8 +30,7 @@ def demo():
 
 @pytest.fixture(scope="module")
 def policy(demo):
-    directory, _ = demo
-    return ECoTPolicy.from_checkpoint(directory, unnorm_key="bridge_orig", max_new_tokens=160)
+    return demo_policy(max_new_tokens=160)
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +47,8 @@ def local_answers(demo, policy):
 
 @pytest.fixture(scope="module")
 def server(policy, local_answers):
-    server = PolicyServer(policy, "127.0.0.1", 0, batch_window_s=0.02, max_batch=4,
+    # Batches of at most 2 rows: one extra compiled batch size for the batching tests.
+    server = PolicyServer(policy, "127.0.0.1", 0, batch_window_s=0.1, max_batch=2,
                           limits=ServerLimits(read_timeout_s=READ_TIMEOUT_S, max_body_bytes=4 << 20,
                                               max_image_pixels=512 * 512, max_instruction_chars=200)).start()
     yield server
@@ -148,17 +148,17 @@ def test_concurrent_clients_are_batched_and_get_their_own_answers(demo, server, 
         except Exception as error:  # surfaced below
             errors.append(error)
 
-    threads = [threading.Thread(target=client, args=(i,)) for i in range(6)]
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(4)]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join(timeout=120)
-    assert not errors and len(replies) == 6
+    assert not errors and len(replies) == 4
     for index, reply in replies.items():
         assert reply["chain_text"] == local_answers[index % 2].chain_text
         np.testing.assert_array_equal(reply["action"], local_answers[index % 2].action)
-    assert server.batcher.batches_run - before < 6            # some requests shared a generator call
-    assert max(reply["batch_size"] for reply in replies.values()) > 1
+    assert server.batcher.batches_run - before < 4            # some requests shared a generator call
+    assert max(reply["batch_size"] for reply in replies.values()) == 2
     # /act_batch: one request, one step per session, distinct sessions required.
     client = PolicyClient(server.url, encoding="raw")
     batch = client.act_batch([e.image for e in examples], [e.instruction for e in examples], ["t-b-0", "t-b-1"])
@@ -270,3 +270,28 @@ def test_cli_user_errors_are_one_line_and_exit_2(tmp_path, capsys):
     assert err.startswith("error: checkpoint directory") and "Traceback" not in err
     assert main(["--checkpoint", str(tmp_path), "--max_batch", "0"]) == 2
     assert "--max_batch must be >= 1" in capsys.readouterr().err
+
+
+def test_a_prompt_the_policy_refuses_is_a_400_and_spares_the_rest_of_its_batch(demo, server, local_answers,
+                                                                                monkeypatch):
+    """The policy's own prompt check (`ChainGenerator.checked_prompt_ids`: a prompt past the
+    model's context) runs per request, before the batch."""
+    _, examples = demo
+    generator = server.policy.generator
+
+    def checked_prompt_ids(instructions, prefixes, max_new_tokens=None):
+        if any("too long" in instruction for instruction in instructions):
+            raise ValueError("instruction makes a 9999-token prompt that passes the model's context")
+        return generator.prompt_ids(instructions, prefixes)
+
+    monkeypatch.setattr(generator, "checked_prompt_ids", checked_prompt_ids, raising=False)
+    client = PolicyClient(server.url, encoding="raw")
+    with pytest.raises(PolicyServerError, match=r"refused items \[0\]: ValueError: .*passes the model's context"
+                       ) as caught:
+        client.act_batch([e.image for e in examples], ["a too long task", examples[1].instruction],
+                         ["t-refused", "t-spared"])
+    refused, spared = caught.value.results
+    assert refused["status"] == 400 and spared["chain_text"] == local_answers[1].chain_text
+    assert server.pool.step_index("t-spared") == 1 and server.pool.step_index("t-refused") == 0
+    with pytest.raises(PolicyServerError, match="400.*passes the model's context"):
+        client.act(examples[0].image, "a too long task")

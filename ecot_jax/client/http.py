@@ -21,9 +21,13 @@ from ecot_jax.client import wire
 
 
 class PolicyServerError(RuntimeError):
+    """The server's 4xx/5xx answer (`status`), or no answer (`status` None). From `act_batch`,
+    `results` holds the answers of the items that were not refused."""
+
     def __init__(self, message: str, status: int | None = None):
         super().__init__(message)
         self.status = status
+        self.results: list | None = None
 
 
 def _arrays(reply: dict) -> dict:
@@ -88,6 +92,12 @@ class PolicyClient:
                           "session": wire.validate_session(session)})
             payloads.append(payload)
         reply = self._request("/act_batch", wire.pack_body({"items": items}, b"".join(payloads)))
+        refused = [(i, r["error"]) for i, r in enumerate(reply["results"]) if "error" in r]
+        if refused:
+            error = PolicyServerError(f"{self.url}/act_batch refused items {[i for i, _ in refused]}: "
+                                      f"{refused[0][1]}", 400)
+            error.results = [r if "error" in r else _arrays(r) for r in reply["results"]]  # the others' answers
+            raise error
         return [_arrays(r) for r in reply["results"]]
 
     def reset(self, session: str | None = None, *, sessions: Sequence[str] | None = None) -> dict:

@@ -7,7 +7,8 @@ The body format is `ecot_jax.client.wire` (shared with the client). Replies are 
                        -> {"action", "normalized_action", "action_ids", "action_valid", "chain_text",
                            "parsed", "source", "timings", "batch_size", "problems"}
     POST /act_batch    {"items": [{"instruction", "image": {..., "bytes"}, "session"?}, ...]} + the
-                       images back to back -> {"results": [one /act reply per item]}
+                       images back to back -> {"results": [one /act reply per item, or
+                       {"error", "status": 400} for an item whose prompt the policy refused]}
     POST /reset        {"session"?} or {"sessions": [...]}: new episodes
     POST /correct      {"text", "hold_steps", "scope", "session"?}
 
@@ -147,21 +148,25 @@ class PolicyServer:
         image = wire.decode_image(item["image"], payload, self.limits.max_image_pixels)
         return StepRequest(session, image, instruction)
 
-    def _run_steps(self, requests: list[StepRequest]) -> list[dict]:
+    def _run_steps(self, requests: list[StepRequest]) -> list[dict | HTTPError]:
+        """One reply per request, or the 400 of a request the policy refused (its prompt)."""
         try:
             self.batcher.submit(requests, timeout_s=self.limits.step_timeout_s)
         except TimeoutError as error:
             raise HTTPError(503, str(error)) from None
         replies = []
         for request in requests:
-            if request.error is not None:
-                error = request.error
+            error = request.error
+            if error is not None and not request.refused:
                 raise HTTPError(500, f"the policy failed: {type(error).__name__}: {error}")
-            replies.append(dict(output_json(request.output), batch_size=request.batch_size))
+            replies.append(HTTPError(400, f"{type(error).__name__}: {error}") if error is not None
+                           else dict(output_json(request.output), batch_size=request.batch_size))
         return replies
 
     def act(self, header: dict, payload: bytes) -> dict:
         [reply] = self._run_steps([self._step_request(header, payload, "/act")])
+        if isinstance(reply, HTTPError):
+            raise reply
         return reply
 
     def act_batch(self, header: dict, payload: bytes) -> dict:
@@ -177,7 +182,10 @@ class PolicyServer:
         sessions = [r.session for r in requests]
         if len(set(sessions)) != len(sessions):
             raise WireError(f"/act_batch items need distinct sessions (one step per episode), got {sessions}")
-        return {"results": self._run_steps(requests)}
+        # 200 with one entry per item: a refused item ({"error", "status": 400}) must not hide the
+        # answers of the others, whose steps were taken.
+        return {"results": [{"error": str(r), "status": r.status} if isinstance(r, HTTPError) else r
+                            for r in self._run_steps(requests)]}
 
     def reset(self, header: dict, payload: bytes) -> dict:
         sessions = header.get("sessions", [header.get("session", DEFAULT_SESSION)])

@@ -39,6 +39,7 @@ class StepRequest:
     instruction: str
     output: PolicyOutput | None = None
     error: BaseException | None = None
+    refused: bool = False  # `error` is this request's own fault (e.g. a prompt past the context): a 400
     batch_size: int = 0  # rows of the generate call that served it (padding included)
     done: threading.Event = dataclasses.field(default_factory=threading.Event)
 
@@ -183,11 +184,31 @@ class StepBatcher:
                 self._run_batch(batch)
             except BaseException as error:  # the policy failed: every waiting client hears why
                 for request in batch:
-                    request.error = error
+                    if request.error is None:
+                        request.error = error
             for request in batch:
                 request.done.set()
 
+    def _refuse_bad_prompts(self, batch: list[StepRequest]) -> list[StepRequest]:
+        """The requests whose prompt the generator accepts; the others are answered with their
+        error, so one client's instruction cannot fail the steps of the clients batched with it."""
+        generator = self.pool.policy.generator
+        check = getattr(generator, "checked_prompt_ids", None)  # the policy's own prompt checks, where present
+        if check is None:
+            return batch
+        accepted = []
+        for request in batch:
+            try:
+                check([request.instruction], [generator.full_prefix])
+                accepted.append(request)
+            except ValueError as error:
+                request.error, request.refused = error, True
+        return accepted
+
     def _run_batch(self, batch: list[StepRequest]) -> None:
+        batch = self._refuse_bad_prompts(batch)
+        if not batch:
+            return
         with self.pool.lock:
             slots = [self.pool.slot(request.session) for request in batch]
             rng = jax.random.fold_in(jax.random.key(0), self.batches_run)
