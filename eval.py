@@ -1,12 +1,20 @@
-"""Offline evaluation of a checkpoint on a held-out split (synthetic or real Bridge data).
+"""Evaluate a checkpoint: offline on a held-out split, or closed loop in the tabletop simulator.
 
     python eval.py --checkpoint=runs/tiny/checkpoints [--data_root=data/synthetic] [--episodes=4] [--out=eval_out]
     python eval.py --checkpoint=ckpt/ecot-bridge --data_root=data/tensorflow_datasets --unnorm_key=bridge_orig
+    python eval.py --closed_loop --checkpoint=DIR --suites=all --episodes=50 --out=OUT \\
+        [--view=train|ood|both] [--reasoning=every_step|freeze|async] [--batch=N] [--compare=DIR2]
+    python eval.py --closed_loop --policy=expert --episodes=20 --out=OUT      # the scripted expert
 
-Writes OUT/report.json (action token accuracy, action L1/MSE per dim in normalised and real units,
-per-tag exact match and token accuracy, box IoU/recall, gripper pixel error, chain parse failure
-rate, tokens per step, steps/s) and OUT/episode_*.gif / *.png (boxes, predicted vs true gripper
-points, the chain beside each frame). A missing synthetic --data_root is generated first.
+Offline: OUT/report.json (action token accuracy, action L1/MSE per dim in normalised and real
+units, per-tag exact match and token accuracy, box IoU/recall, gripper pixel error, chain parse
+failure rate, tokens per step, steps/s) and OUT/episode_*.gif / *.png. A missing synthetic
+--data_root is generated first.
+
+Closed loop: OUT/closed_loop.json (per suite and view: success rate with its Wilson 95% interval,
+episodes, mean steps, failure reasons, tokens/step, policy steps/s; every episode's record),
+OUT/gifs/*.gif (chains, boxes and gripper points drawn on the frames), OUT/index.html (the table
+and the GIFs; with --compare both checkpoints side by side on the same seeds), a printed table.
 """
 
 import json
@@ -19,37 +27,73 @@ from absl import app, flags, logging
 
 flags.DEFINE_string("checkpoint", None, "Checkpoint directory (a training run's or an imported one).")
 flags.DEFINE_string("data_root", "data/synthetic", "Synthetic world (generated if missing) or a TFDS directory.")
-flags.DEFINE_string("out", "eval_out", "Output directory for report.json and the images.")
+flags.DEFINE_string("out", "eval_out", "Output directory for the reports and the images.")
 flags.DEFINE_string("dataset", "bridge_orig", "TFDS dataset to evaluate on (its held-out split).")
-flags.DEFINE_string("unnorm_key", None, "Statistics to un-normalise actions with (default: --dataset).")
-flags.DEFINE_integer("episodes", 4, "Held-out episodes to evaluate (0 = all).")
-flags.DEFINE_integer("batch_size", 8, "Frames per generation batch.")
+flags.DEFINE_string("unnorm_key", None, "Statistics to un-normalise actions with (default: --dataset; "
+                    "closed loop: bridge_orig when the checkpoint has it).")
+flags.DEFINE_integer("episodes", 4, "Offline: held-out episodes (0 = all). Closed loop: episodes per suite and "
+                     "view (default 50).")
+flags.DEFINE_integer("batch_size", 8, "Offline: frames per generation batch.")
 flags.DEFINE_integer("max_new_tokens", None, "Token budget per frame (default 1024 with reasoning, 8 without).")
 flags.DEFINE_string("dtype", None, "Compute dtype override, e.g. float32 on CPU.")
 flags.DEFINE_integer("step", None, "Checkpoint step (default: latest).")
-flags.DEFINE_integer("gif_episodes", 4, "Episodes to draw (GIF + PNGs).")
-flags.mark_flags_as_required(["checkpoint"])
+flags.DEFINE_integer("gif_episodes", None, "Episodes to draw (offline: 4 in all; closed loop: 2 per suite and view).")
+# Closed loop.
+flags.DEFINE_boolean("closed_loop", False, "Run episodes in the tabletop simulator instead of the offline eval.")
+flags.DEFINE_enum("policy", "checkpoint", ["checkpoint", "expert"], "Closed loop: --checkpoint's policy or the "
+                  "scripted expert (no checkpoint).")
+flags.DEFINE_string("suites", "all", "Closed loop: comma-separated suites, or all.")
+flags.DEFINE_enum("view", "train", ["train", "ood", "both"], "Closed loop: camera view(s).")
+flags.DEFINE_enum("reasoning", "every_step", ["every_step", "freeze", "async"], "Closed loop: reasoning reuse mode.")
+flags.DEFINE_integer("freeze_every", 5, "Closed loop, --reasoning=freeze: steps between full chains.")
+flags.DEFINE_integer("batch", 8, "Closed loop: envs stepped in lockstep (one batched sampler call per step).")
+flags.DEFINE_string("compare", None, "Closed loop: a second checkpoint (or expert) run on the same seeds, shown side by side.")
+flags.DEFINE_integer("seed", 0, "Closed loop: first episode seed of every suite.")
+flags.DEFINE_integer("max_steps", None, "Closed loop: a step cap on top of the simulator's time limit.")
 FLAGS = flags.FLAGS
+
+
+def _offline() -> int:
+    from ecot_jax.eval.run import EvalSettings, evaluate
+
+    if not FLAGS.checkpoint:
+        print("eval.py: --checkpoint=DIR is required (or --closed_loop --policy=expert)", file=sys.stderr)
+        return 1
+    settings = EvalSettings(checkpoint=FLAGS.checkpoint, data_root=FLAGS.data_root, out=FLAGS.out,
+                            dataset=FLAGS.dataset, unnorm_key=FLAGS.unnorm_key, episodes=FLAGS.episodes or None,
+                            batch_size=FLAGS.batch_size, max_new_tokens=FLAGS.max_new_tokens, dtype=FLAGS.dtype,
+                            step=FLAGS.step, gif_episodes=4 if FLAGS.gif_episodes is None else FLAGS.gif_episodes)
+    report = evaluate(settings)
+    print(json.dumps(report["metrics"], indent=1))
+    print(f"report: {os.path.join(settings.out, 'report.json')}  images: {len(report['images'])}", file=sys.stderr)
+    return 0
+
+
+def _closed_loop() -> int:
+    from ecot_jax.eval.closed_loop_cli import ClosedLoopSettings, run_closed_loop_eval
+
+    settings = ClosedLoopSettings(
+        checkpoint=FLAGS.checkpoint, policy=FLAGS.policy, suites=FLAGS.suites,
+        episodes=FLAGS.episodes if FLAGS["episodes"].present else 50, out=FLAGS.out, view=FLAGS.view,
+        reasoning=FLAGS.reasoning, freeze_every=FLAGS.freeze_every, batch=FLAGS.batch, compare=FLAGS.compare,
+        unnorm_key=FLAGS.unnorm_key, max_new_tokens=FLAGS.max_new_tokens, dtype=FLAGS.dtype, step=FLAGS.step,
+        first_seed=FLAGS.seed, max_steps=FLAGS.max_steps,
+        gif_episodes=2 if FLAGS.gif_episodes is None else FLAGS.gif_episodes)
+    run_closed_loop_eval(settings)
+    print(f"results: {os.path.join(FLAGS.out, 'closed_loop.json')}  page: {os.path.join(FLAGS.out, 'index.html')}",
+          file=sys.stderr)
+    return 0
 
 
 def main(argv):
     del argv
     if not FLAGS["verbosity"].present:
         logging.set_verbosity(logging.WARNING)
-    from ecot_jax.eval.run import EvalSettings, evaluate
-
-    settings = EvalSettings(checkpoint=FLAGS.checkpoint, data_root=FLAGS.data_root, out=FLAGS.out,
-                            dataset=FLAGS.dataset, unnorm_key=FLAGS.unnorm_key, episodes=FLAGS.episodes or None,
-                            batch_size=FLAGS.batch_size, max_new_tokens=FLAGS.max_new_tokens, dtype=FLAGS.dtype,
-                            step=FLAGS.step, gif_episodes=FLAGS.gif_episodes)
     try:
-        report = evaluate(settings)
+        return _closed_loop() if FLAGS.closed_loop else _offline()
     except (ValueError, FileNotFoundError) as error:
         print(f"eval.py: {error}", file=sys.stderr)
         return 1
-    print(json.dumps(report["metrics"], indent=1))
-    print(f"report: {os.path.join(settings.out, 'report.json')}  images: {len(report['images'])}", file=sys.stderr)
-    return 0
 
 
 if __name__ == "__main__":

@@ -28,3 +28,13 @@ def tiny_tokenizer(tiny_tokenizer_dir):
     from ecot_jax.text.tokenizer import load_tokenizer
 
     return load_tokenizer(tiny_tokenizer_dir)
+
+
+@pytest.fixture(scope="session")
+def random_checkpoint_dir(tmp_path_factory, tiny_tokenizer_dir):
+    """A random-weight checkpoint of the small test model (lm_head sharpened so greedy decoding is
+    far from float ties; its chains and actions are garbage), built once per session."""
+    from ecot_jax.testing.random_checkpoint import example_norm_stats, save_random_checkpoint, small_vla_config
+
+    return save_random_checkpoint(tmp_path_factory.mktemp("random_checkpoint") / "random", small_vla_config(),
+                                  tiny_tokenizer_dir, example_norm_stats(), logit_scale=30.0)

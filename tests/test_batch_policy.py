@@ -9,7 +9,7 @@ from ecot_jax.client.protocols import BatchPolicy, Observation
 from ecot_jax.inference.batch_policy import LocalBatchPolicy
 from ecot_jax.inference.policy import ECoTPolicy
 from ecot_jax.inference.reuse import EveryStep, Freeze
-from ecot_jax.testing.random_checkpoint import demo_checkpoint, example_norm_stats, save_random_checkpoint, small_vla_config
+from ecot_jax.testing.random_checkpoint import demo_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -19,10 +19,8 @@ def demo_policy():
 
 
 @pytest.fixture(scope="module")
-def random_policy(tmp_path_factory, tiny_tokenizer_dir):
-    directory = save_random_checkpoint(tmp_path_factory.mktemp("random_ckpt"), small_vla_config(), tiny_tokenizer_dir,
-                                       example_norm_stats(), logit_scale=30.0)
-    return ECoTPolicy.from_checkpoint(directory, max_new_tokens=10)
+def random_policy(random_checkpoint_dir):
+    return ECoTPolicy.from_checkpoint(random_checkpoint_dir, max_new_tokens=10)
 
 
 def _episodes(examples, num_slots, seed):
@@ -92,7 +90,7 @@ def test_batched_stepping_equals_one_by_one_on_memorised_chains(demo_policy, reu
 
 def test_batched_stepping_equals_one_by_one_on_a_random_model(random_policy):
     rng = np.random.default_rng(0)
-    episodes = [(rng.integers(0, 256, (64, 64, 3), dtype=np.uint8), f"put the {c} block in the bowl")
+    episodes = [(rng.integers(0, 256, (56, 56, 3), dtype=np.uint8), f"put the {c} block in the bowl")
                 for c in ("red", "green", "blue")]
     alone = _run_one_by_one(random_policy, EveryStep(), episodes, SCHEDULE)
     together = _run_batched(random_policy, EveryStep(), episodes, SCHEDULE)

@@ -207,15 +207,25 @@ class ECoTPolicy:
         rows += [rows[-1]] * (padded_batch(len(rows)) - len(rows))
         generations = self._planner.generate(self.generator, [images[i] for i in rows], [instructions[i] for i in rows],
                                              [plans[i] for i in rows], rng=rng)
-        outputs = []
-        for slot, instruction, plan, generation in zip(slots, instructions, plans, generations):
-            self._planner.record(slot, instruction, plan, generation)
-            output = self._output(generation, plan.source, start)
-            state = self._slot(slot)
-            state.step_index += 1
-            state.last_output, state.last_instruction = output, instruction
-            outputs.append(output)
-        return outputs
+        return [self.end_step(generation, plan.source, instruction, start, slot=slot)
+                for slot, instruction, plan, generation in zip(slots, instructions, plans, generations)]
+
+    # `step` in two halves for callers that batch episodes themselves (a serving loop): begin each,
+    # generate all rows in one call, end each. `step_batch` is the same thing for slots of one policy.
+    def begin_step(self, image: np.ndarray, instruction: str, *, slot: int = 0) -> tuple[str, str]:
+        """The forced prefix of `slot`'s next step and its source ("full", "frozen", ...)."""
+        plan = self._plan(slot, image, instruction)
+        return plan.prefix, plan.source
+
+    def end_step(self, generation: Generation, source: str, instruction: str, start: float, *,
+                 slot: int = 0) -> PolicyOutput:
+        """Record `generation` (made with `begin_step`'s prefix) as `slot`'s step."""
+        self._planner.record(slot, instruction, Plan(generation.forced_prefix, source), generation)
+        output = self._output(generation, source, start)
+        state = self._slot(slot)
+        state.step_index += 1
+        state.last_output, state.last_instruction = output, instruction
+        return output
 
     def _output(self, generation: Generation, source: str, start: float) -> PolicyOutput:
         sample = self.generator.last_sample

@@ -36,8 +36,10 @@ def random_params(config: VLAConfig, seed: int = 0, logit_scale: float = 1.0):
     from ecot_jax.models.vla import VLA
 
     size = config.image_size
-    params = VLA(config).init(jax.random.key(seed), jnp.ones((1, 4), jnp.int32), jnp.zeros((1, size, size, 3), jnp.uint8),
-                              jnp.ones((1,), bool), jnp.ones((1, 4), bool))["params"]
+    # One compiled init instead of thousands of small eager ops (minutes on a busy 2-core machine).
+    params = jax.jit(VLA(config).init)(jax.random.key(seed), jnp.ones((1, 4), jnp.int32),
+                                       jnp.zeros((1, size, size, 3), jnp.uint8), jnp.ones((1,), bool),
+                                       jnp.ones((1, 4), bool))["params"]
     params = jax.tree_util.tree_map(lambda x: np.array(x), params)  # writable host copies
     if logit_scale != 1.0:
         params["llm"]["lm_head"]["kernel"] = params["llm"]["lm_head"]["kernel"] * np.float32(logit_scale)

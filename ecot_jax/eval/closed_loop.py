@@ -1,0 +1,227 @@
+"""The closed-loop runner: any `Env` x any `BatchPolicy`, many episodes in lockstep batches.
+
+`run_closed_loop(specs, make_env, make_policy)` runs every `EpisodeSpec` (suite, view, seed, task)
+with `batch` env slots per view: all slots with a running episode act together in one
+`policy.act` call per control step, and a slot whose episode ends starts the next pending one.
+Given a deterministic env and policy the run is deterministic (episodes are assigned to slots
+in a fixed order). An act without a valid, finite f32[7] action becomes a zero-motion step (no
+translation or rotation, the gripper held where it was last commanded; open at the start) and
+is counted in `invalid_actions`. `write_results` writes `OUT/closed_loop.json`; frames of the
+first `gif_episodes` episodes of each suite and view are drawn into `OUT/gifs/`.
+
+>>> from ecot_jax.testing.toy_env import ToyReachEnv, ToyExpert, toy_specs
+>>> result = run_closed_loop(toy_specs(["near", "far"], ["train"], 3), ToyReachEnv, ToyExpert, batch=2,
+...                          progress=False)
+>>> [(r.suite, r.seed, r.success, r.reason) for r in result.records][:2]
+[('near', 0, True, 'success'), ('near', 1, True, 'success')]
+>>> result.summaries["far"]["train"]["success_rate"]
+1.0
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from ecot_jax.client.protocols import BatchPolicy, Env, Observation, PolicyAct
+from ecot_jax.eval.closed_loop_frames import draw_step, save_gif
+from ecot_jax.eval.closed_loop_stats import summaries
+
+RESULTS_FILE = "closed_loop.json"
+GIF_DIR = "gifs"
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeSpec:
+    suite: str
+    view: str
+    seed: int
+    task: Any = None  # handed to `env.reset(seed, task)`
+
+
+@dataclasses.dataclass
+class EpisodeRecord:
+    suite: str
+    view: str
+    seed: int
+    instruction: str = ""
+    success: bool = False
+    reason: str = ""            # the env's info["reason"] (END_REASONS), "timeout" at the runner's max_steps
+    steps: int = 0
+    invalid_actions: int = 0    # acts without a valid finite action (run as zero-motion steps)
+    tokens: int = 0             # tokens the policy generated over the episode
+    policy_s: float = 0.0       # this episode's share of the wall time inside policy.act
+    gif: str | None = None      # path relative to the output directory
+
+
+@dataclasses.dataclass
+class ClosedLoopResult:
+    records: list[EpisodeRecord]
+    summaries: dict[str, dict[str, dict]]  # {suite: {view: summary}} (closed_loop_stats.summarize)
+    wall_s: float
+    policy_s: float
+    steps: int
+
+    def to_json(self, **extra) -> dict:
+        return {**extra, "suites": self.summaries, "overall": {
+                    "episodes": len(self.records), "steps": self.steps, "wall_s": self.wall_s,
+                    "policy_steps_per_s": self.steps / self.policy_s if self.policy_s > 0 else None,
+                    "success_rate": (sum(r.success for r in self.records) / len(self.records)) if self.records else 0.0},
+                "episodes": [dataclasses.asdict(r) for r in self.records]}
+
+
+def zero_motion(gripper: float) -> np.ndarray:
+    """f32[7]: no translation or rotation, the gripper at `gripper`."""
+    action = np.zeros(7, np.float32)
+    action[6] = gripper
+    return action
+
+
+def applied_action(act: PolicyAct, gripper: float) -> tuple[np.ndarray, bool]:
+    """The action an env is stepped with, and whether the policy's own action was usable."""
+    try:
+        action = np.asarray(act.action, np.float32).reshape(-1)
+    except (TypeError, ValueError):
+        return zero_motion(gripper), False
+    if not act.action_valid or action.shape != (7,) or not np.isfinite(action).all():
+        return zero_motion(gripper), False
+    return action, True
+
+
+@dataclasses.dataclass
+class _Running:
+    record: EpisodeRecord
+    observation: Observation
+    gripper: float = 1.0
+    frames: list | None = None  # PIL frames, for episodes that get a GIF
+
+
+class _Progress:
+    def __init__(self, total: int, enabled: bool):
+        self.bar = tqdm(total=total, unit="ep", desc="closed loop", disable=not enabled, dynamic_ncols=True)
+        self.steps, self.policy_s, self.successes = 0, 0.0, 0
+
+    def step(self, rows: int, policy_s: float) -> None:
+        self.steps += rows
+        self.policy_s += policy_s
+        self.bar.set_postfix(steps=self.steps, success=self.successes,
+                             policy_steps_per_s=f"{self.steps / max(self.policy_s, 1e-9):.2f}", refresh=False)
+        self.bar.refresh()
+
+    def episode(self, success: bool) -> None:
+        self.successes += int(success)
+        self.bar.update(1)
+
+
+def run_closed_loop(specs: Sequence[EpisodeSpec], make_env: Callable[[str], Env],
+                    make_policy: Callable[[Sequence[Env]], BatchPolicy], *, batch: int = 8,
+                    max_steps: int | None = None, gif_episodes: int = 2, out_dir: str | Path | None = None,
+                    progress: bool = True) -> ClosedLoopResult:
+    """Run `specs`; `make_env(view)` builds one env slot, `make_policy(envs)` the policy acting in
+    them (slot i is envs[i]; a policy that reads env state, like a scripted expert, binds to them).
+    GIFs are written under `out_dir` (none without it). `max_steps` caps episodes the env does not end.
+    """
+    if batch < 1:
+        raise ValueError(f"run_closed_loop: batch must be >= 1, got {batch}")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"run_closed_loop: max_steps must be >= 1, got {max_steps}")
+    started = time.perf_counter()
+    records: list[EpisodeRecord | None] = [None] * len(specs)
+    gif_indices = _gif_indices(specs, gif_episodes if out_dir is not None else 0)
+    views = list(dict.fromkeys(spec.view for spec in specs))
+    bar = _Progress(len(specs), progress)
+    for view in views:
+        queue = deque(i for i, spec in enumerate(specs) if spec.view == view)
+        envs = [make_env(view) for _ in range(min(batch, len(queue)))]
+        policy = make_policy(envs)
+        _run_view(specs, queue, envs, policy, records, gif_indices, out_dir, max_steps, bar)
+    bar.bar.close()
+    done = [r for r in records if r is not None]
+    return ClosedLoopResult(records=done, summaries=summaries(dataclasses.asdict(r) for r in done),
+                            wall_s=time.perf_counter() - started, policy_s=bar.policy_s, steps=bar.steps)
+
+
+def _gif_indices(specs: Sequence[EpisodeSpec], per_group: int) -> set[int]:
+    counts: dict[tuple[str, str], int] = {}
+    chosen = set()
+    for index, spec in enumerate(specs):
+        key = (spec.suite, spec.view)
+        if counts.get(key, 0) < per_group:
+            counts[key] = counts.get(key, 0) + 1
+            chosen.add(index)
+    return chosen
+
+
+def _run_view(specs, queue: deque, envs, policy, records, gif_indices, out_dir, max_steps, bar) -> None:
+    running: dict[int, tuple[int, _Running]] = {}
+
+    def start(slots: list[int]) -> None:
+        slots = slots[:len(queue)]
+        if not slots:
+            return
+        policy.reset(slots)
+        for slot in slots:
+            index = queue.popleft()
+            spec = specs[index]
+            observation = envs[slot].reset(spec.seed, spec.task)
+            record = EpisodeRecord(spec.suite, spec.view, spec.seed, instruction=observation.instruction)
+            running[slot] = (index, _Running(record, observation, frames=[] if index in gif_indices else None))
+
+    start(list(range(len(envs))))
+    while running:
+        slots = sorted(running)
+        began = time.perf_counter()
+        acts = policy.act(slots, [running[s][1].observation for s in slots])
+        elapsed = time.perf_counter() - began
+        if len(acts) != len(slots):
+            raise ValueError(f"closed loop: the policy answered {len(acts)} acts for {len(slots)} slots")
+        bar.step(len(slots), elapsed)
+        ended = []
+        for slot, act in zip(slots, acts):
+            index, run = running[slot]
+            record = run.record
+            action, usable = applied_action(act, run.gripper)
+            if usable:
+                run.gripper = float(action[6])
+            if run.frames is not None:
+                run.frames.append(draw_step(run.observation.image_0, act.chain_text, instruction=record.instruction,
+                                            step=record.steps, action=action, action_valid=usable,
+                                            title=f"{record.suite} / {record.view} / seed {record.seed}"))
+            observation, _, done, info = envs[slot].step(action)
+            run.observation = observation
+            record.steps += 1
+            record.invalid_actions += int(not usable)
+            record.tokens += int(act.tokens)
+            record.policy_s += elapsed / len(slots)
+            if done or (max_steps is not None and record.steps >= max_steps):
+                record.success = bool(info.get("success", False))
+                record.reason = str(info.get("reason", "unknown")) if done else "timeout"
+                if run.frames is not None:
+                    run.frames.append(draw_step(observation.image_0, "", instruction=record.instruction,
+                                                step=record.steps, action=zero_motion(run.gripper), action_valid=True,
+                                                title=f"{record.reason.upper()}  seed {record.seed}"))
+                    name = f"{GIF_DIR}/{record.suite}_{record.view}_{record.seed:05d}.gif"
+                    save_gif(run.frames, Path(out_dir) / name)
+                    record.gif = name
+                records[index] = record
+                bar.episode(record.success)
+                del running[slot]
+                ended.append(slot)
+        start(ended)
+
+
+def write_results(result: ClosedLoopResult, out_dir: str | Path, **extra) -> Path:
+    """`out_dir/closed_loop.json` with the summaries, the overall numbers and every episode."""
+    from ecot_jax.fileio import atomic_path
+
+    path = Path(out_dir) / RESULTS_FILE
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(json.dumps(result.to_json(**extra), indent=1))
+    return path

@@ -1,0 +1,165 @@
+"""What `python eval.py --closed_loop` does: build the policy (a checkpoint's `ECoTPolicy` in a
+reuse mode, or the scripted expert), run every suite and view of a world in lockstep batches,
+write `OUT/closed_loop.json`, the GIFs and `OUT/index.html`, and print the table. With `compare`
+a second checkpoint runs on the same seeds into `OUT/compare/` and the page shows both.
+
+>>> settings = ClosedLoopSettings(policy="expert", suites=("in_distribution",), episodes=4, out="out")
+>>> report = run_closed_loop_eval(settings)                   # the tabletop simulator
+>>> report["suites"]["in_distribution"]["train"]["success_rate"]
+1.0
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Callable, Sequence
+
+from ecot_jax.client.protocols import BatchPolicy, Env
+from ecot_jax.eval.closed_loop import EpisodeSpec, run_closed_loop, write_results
+from ecot_jax.eval.closed_loop_report import write_index
+from ecot_jax.eval.closed_loop_stats import format_table
+
+REASONING_MODES = ("every_step", "freeze", "async")
+VIEW_CHOICES = {"train": ("train",), "ood": ("ood",), "both": ("train", "ood")}
+
+
+@dataclasses.dataclass(frozen=True)
+class World:
+    """Where episodes run: its suites, the episode specs of a suite and view, env slots, the expert."""
+
+    name: str
+    suites: tuple[str, ...]
+    specs: Callable[[str, str, int, int], list[EpisodeSpec]]  # (suite, view, episodes, first_seed)
+    make_env: Callable[[str], Env]                              # view -> one env slot
+    make_expert: Callable[[Sequence[Env]], BatchPolicy]         # envs -> the scripted expert bound to them
+
+
+def tabletop_world() -> World:
+    """The built-in tabletop simulator (`ecot_jax.sim`) and its generalisation suites."""
+    from ecot_jax.sim.env import TabletopEnv
+    from ecot_jax.sim.expert import ExpertBatchPolicy
+    from ecot_jax.sim.tasks import SUITES, make_suite
+
+    def specs(suite, view, episodes, first_seed):
+        return [EpisodeSpec(suite, view, seed, task) for seed, task in make_suite(suite, view, episodes, first_seed)]
+
+    return World("tabletop", tuple(SUITES), specs, lambda view: TabletopEnv(view=view), ExpertBatchPolicy)
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoopSettings:
+    checkpoint: str | None = None
+    policy: str = "checkpoint"  # "checkpoint" | "expert"
+    suites: tuple[str, ...] | str = "all"
+    episodes: int = 50
+    out: str = "eval_out/closed_loop"
+    view: str = "train"  # "train" | "ood" | "both"
+    reasoning: str = "every_step"
+    freeze_every: int = 5
+    batch: int = 8
+    compare: str | None = None  # a second checkpoint (or "expert"), run on the same seeds
+    unnorm_key: str | None = None  # default: bridge_orig when the checkpoint has it
+    max_new_tokens: int | None = None
+    dtype: str | None = None
+    step: int | None = None
+    first_seed: int = 0
+    max_steps: int | None = None  # a cap on top of the env's own time limit
+    gif_episodes: int = 2  # per suite and view
+    progress: bool = True
+
+
+def _reuse(settings: ClosedLoopSettings):
+    from ecot_jax.inference.reuse import Async, EveryStep, Freeze
+
+    if settings.reasoning not in REASONING_MODES:
+        raise ValueError(f"--reasoning={settings.reasoning!r} is not one of {REASONING_MODES}")
+    return {"every_step": EveryStep, "freeze": lambda: Freeze(settings.freeze_every), "async": Async}[settings.reasoning]()
+
+
+def checkpoint_policy(directory: str, settings: ClosedLoopSettings):
+    """A `LocalBatchPolicy` on the checkpoint in `directory`, acting in `bridge_orig` units."""
+    from ecot_jax.checkpoints import load_checkpoint  # noqa: F401  (fail early with the loader's message)
+    from ecot_jax.inference.batch_policy import LocalBatchPolicy
+    from ecot_jax.inference.policy import ECoTPolicy, load_generator, select_norm_stats
+
+    if not Path(directory).exists():
+        raise FileNotFoundError(f"checkpoint directory {directory} does not exist; train one with train.py "
+                                "or pass --policy=expert")
+    reuse = _reuse(settings)
+    generator, meta = load_generator(directory, step=settings.step, max_new_tokens=settings.max_new_tokens,
+                                     dtype=settings.dtype)
+    norm_stats = meta.get("norm_stats") or {}
+    key = settings.unnorm_key or ("bridge_orig" if "bridge_orig" in norm_stats else None)
+    select_norm_stats(norm_stats, key, f"checkpoint {directory}")  # the clear error before any episode
+    policy = ECoTPolicy(generator, norm_stats, reuse=reuse, unnorm_key=key, where=f"checkpoint {directory}")
+    return LocalBatchPolicy(policy), meta
+
+
+def _suites(settings: ClosedLoopSettings, world: World) -> tuple[str, ...]:
+    names = settings.suites
+    if names == "all" or names == ("all",):
+        return world.suites
+    names = tuple(n.strip() for n in (names.split(",") if isinstance(names, str) else names) if n.strip())
+    unknown = [n for n in names if n not in world.suites]
+    if unknown or not names:
+        raise ValueError(f"--suites: unknown suite(s) {unknown or names}; choose from {list(world.suites)} or 'all'")
+    return names
+
+
+def _views(settings: ClosedLoopSettings) -> tuple[str, ...]:
+    if settings.view not in VIEW_CHOICES:
+        raise ValueError(f"--view={settings.view!r} is not one of {sorted(VIEW_CHOICES)}")
+    return VIEW_CHOICES[settings.view]
+
+
+def _run_policy(label: str, source: str | None, settings: ClosedLoopSettings, world: World,
+                specs: list[EpisodeSpec], out_dir: Path) -> dict:
+    if source is None:
+        make_policy, described = world.make_expert, {"policy": "expert"}
+    else:
+        local, meta = checkpoint_policy(source, settings)
+        make_policy = lambda envs: local  # noqa: E731  (one model for every view)
+        described = {"policy": "checkpoint", "checkpoint": str(source), "chain_layout": meta.get("chain_layout"),
+                     "step": meta.get("step"), "unnorm_key": local.policy.unnorm_key, "reasoning": settings.reasoning}
+    try:
+        result = run_closed_loop(specs, world.make_env, make_policy, batch=settings.batch, max_steps=settings.max_steps,
+                                 gif_episodes=settings.gif_episodes, out_dir=out_dir, progress=settings.progress)
+    finally:
+        if source is not None:
+            local.close()
+    report = result.to_json(label=label, world=world.name, **described,
+                            settings={k: v if not isinstance(v, tuple) else list(v)
+                                      for k, v in dataclasses.asdict(settings).items()})
+    write_results(result, out_dir, **{k: v for k, v in report.items() if k not in ("suites", "overall", "episodes")})
+    return report
+
+
+def run_closed_loop_eval(settings: ClosedLoopSettings, world: World | None = None) -> dict:
+    """Run, write OUT/closed_loop.json (+ OUT/compare/ with `compare`) and OUT/index.html; print the table."""
+    if settings.policy not in ("checkpoint", "expert"):
+        raise ValueError(f"--policy={settings.policy!r} is not 'checkpoint' or 'expert'")
+    if settings.policy == "checkpoint" and not settings.checkpoint:
+        raise ValueError("--closed_loop needs --checkpoint=DIR, or --policy=expert for the scripted expert")
+    if settings.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1 for the closed loop, got {settings.episodes}")
+    world = world or tabletop_world()
+    suites, views = _suites(settings, world), _views(settings)
+    specs = [spec for view in views for suite in suites
+             for spec in world.specs(suite, view, settings.episodes, settings.first_seed)]
+    out = Path(settings.out)
+    source = None if settings.policy == "expert" else settings.checkpoint
+    label = "expert" if source is None else os.path.basename(os.path.normpath(source))
+    report = _run_policy(label, source, settings, world, specs, out)
+    other = None
+    if settings.compare:
+        other_source = None if settings.compare == "expert" else settings.compare
+        other_label = "expert" if other_source is None else os.path.basename(os.path.normpath(other_source))
+        if other_label == label:
+            other_label = f"{other_label} (compare)"
+        other = _run_policy(other_label, other_source, settings, world, specs, out / "compare")
+    write_index(out, report, other)
+    print(format_table(report["suites"], other["suites"] if other else None,
+                       names=(label, other["label"] if other else "")))
+    return report
