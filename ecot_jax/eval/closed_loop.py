@@ -105,7 +105,8 @@ class _Running:
 
 class _Progress:
     def __init__(self, total: int, enabled: bool):
-        self.bar = tqdm(total=total, unit="ep", desc="closed loop", disable=not enabled, dynamic_ncols=True)
+        self.bar = tqdm(total=total, unit="ep", desc="closed loop", disable=not enabled, dynamic_ncols=True,
+                        mininterval=1.0)
         self.steps, self.policy_s, self.successes = 0, 0.0, 0
 
     def step(self, rows: int, policy_s: float) -> None:
@@ -113,7 +114,7 @@ class _Progress:
         self.policy_s += policy_s
         self.bar.set_postfix(steps=self.steps, success=self.successes,
                              policy_steps_per_s=f"{self.steps / max(self.policy_s, 1e-9):.2f}", refresh=False)
-        self.bar.refresh()
+        self.bar.update(0)  # redraws at most every `mininterval`, so step counts move between episodes
 
     def episode(self, success: bool) -> None:
         self.successes += int(success)

@@ -109,7 +109,8 @@ def draw_step(image: np.ndarray, chain_text: str, *, instruction: str, step: int
     x, y = width + 8, 6
     action = np.asarray(action, np.float64).reshape(-1)
     numbers = " ".join(f"{v:+.3f}" if math.isfinite(v) else "nan" for v in action[:7])
-    lines = [(printable(title or instruction, 60), (40, 40, 120)), (f"step {step}", TEXT_COLOR),
+    lines = [(printable(title, 60), (40, 40, 120))] if title else []
+    lines += [(printable(instruction, 60), (40, 40, 120)), (f"step {step}", TEXT_COLOR),
              (f"action {numbers}" if action_valid else "action INVALID -> no motion",
               TEXT_COLOR if action_valid else BOX_COLOR)]
     for line, color in lines:
