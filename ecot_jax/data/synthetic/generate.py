@@ -1,6 +1,7 @@
 """Generates one complete synthetic world into a directory (see `ensure_synthetic` for the
-idempotent, atomic entry point). Owns the camera rigs of each dataset, the random streams and
-the layout (docs/interfaces.md section 4):
+idempotent, atomic entry point). Owns the random streams and the layout (docs/interfaces.md
+section 4); cameras come from `ecot_jax.sim.cameras`, tasks (respecting the held-out splits of
+`ecot_jax.sim.splits`) from `ecot_jax.sim.tasks`:
 
     tfds/bridge_orig/1.0.0/  tfds/fractal20220817_data/0.1.0/  tfds/taco_play/0.1.0/
     embodied_features_bridge.json   vlm/llava_synthetic.json   vlm/images/   tokenizer/
@@ -14,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 from typing import Callable
 
@@ -23,14 +23,17 @@ import tensorflow_datasets as tfds
 from tqdm.auto import tqdm
 
 from ecot_jax.data.synthetic import schemas
-from ecot_jax.sim.scripted import Episode, script_pick_and_place
 from ecot_jax.data.synthetic.layout import (DATASET_VERSIONS, EPISODES_PER_FILE, GENERATOR_VERSION,
                                             MANIFEST, WorldSize, resolve_size)
 from ecot_jax.data.synthetic.reasoning import chain_corpus, episode_record
 from ecot_jax.sim.render import render_view, visible_boxes
 from ecot_jax.data.synthetic.rlds_writer import write_tfds
 from ecot_jax.data.synthetic.vlm import row_texts, vlm_rows
-from ecot_jax.sim.world import Camera, jittered_camera, look_at_camera, sample_scene
+from ecot_jax.sim.cameras import (bridge_main_camera, camera_rng as _camera_rng, fractal_camera,
+                                  taco_static_camera, taco_wrist_camera)
+from ecot_jax.sim.env import TabletopEnv, episode_cameras
+from ecot_jax.sim.expert import Episode, record_episode
+from ecot_jax.sim.tasks import sample_task
 
 
 def _tokenizer_corpus(records: dict, instructions: list[str], vlm_texts: list[str]) -> list[str]:
@@ -53,55 +56,30 @@ def _tokenizer_corpus(records: dict, instructions: list[str], vlm_texts: list[st
     return texts + [str(i) for i in range(256)]
 
 
-# Camera rigs: a fixed nominal pose per dataset, jittered per episode.
-def bridge_main_camera(rng) -> Camera:
-    return jittered_camera(rng, (-0.05, 0.0, 0.45), (0.36, 0.0, 0.05), 250.0, schemas.BRIDGE_IMAGE)
-
-
-def bridge_side_camera(rng) -> Camera:
-    return jittered_camera(rng, (0.36, 0.48, 0.34), (0.36, 0.0, 0.02), 230.0, schemas.BRIDGE_IMAGE)
-
-
-def fractal_camera(rng) -> Camera:
-    return jittered_camera(rng, (-0.07, 0.0, 0.48), (0.36, 0.0, 0.05), 260.0, schemas.FRACTAL_IMAGE)
-
-
-def taco_static_camera(rng) -> Camera:
-    return jittered_camera(rng, (0.80, -0.05, 0.42), (0.36, 0.0, 0.0), 140.0, schemas.TACO_STATIC)
-
-
-def taco_wrist_camera(episode: Episode, step: int) -> Camera:
-    """Rides on the wrist, behind and above the fingers, looking down past them."""
-    x, y, z, _, _, yaw, _ = (float(v) for v in episode.states[step])
-    c, s = math.cos(yaw), math.sin(yaw)
-    eye = (x - 0.05 * c, y - 0.05 * s, z + 0.10)
-    target = (x + 0.06 * c, y + 0.06 * s, z - 0.06)
-    return look_at_camera(eye, target, 55.0, schemas.TACO_GRIPPER)
-
-
-def _camera_rng(seed: int, dataset: str, index: int) -> np.random.Generator:
-    """Per-episode camera jitter, independent of the order TFDS consumes the examples in."""
-    code = {"bridge_orig": 1, "fractal20220817_data": 2, "taco_play": 3, "vlm": 4}[dataset]
-    return np.random.default_rng([seed, code, index])
-
-
 def _split_counts(total: int, held_out: str) -> dict[str, int]:
     held = max(1, total // 8) if total >= 3 else 0
     return {"train": total - held, held_out: held} if held else {"train": total}
 
 
-def _episodes(rng, count: int) -> list[Episode]:
-    episodes = []
-    for _ in range(count):
-        episodes.append(script_pick_and_place(rng, sample_scene(rng)))
-    return episodes
+_DATASET_CODES = {"bridge_orig": 1, "fractal20220817_data": 2, "taco_play": 3}
+
+
+def episode_seed(seed: int, dataset: str, index: int) -> int:
+    """The simulator seed (cameras, start pose, expert choices) of a recorded episode."""
+    return int(np.random.SeedSequence([seed, _DATASET_CODES[dataset], index]).generate_state(1)[0])
+
+
+def _episodes(rng, count: int, seed: int, dataset: str) -> list[Episode]:
+    """`count` expert episodes on training tasks, recorded in the simulator (no rendering)."""
+    env = TabletopEnv(view="train", render=False)
+    return [record_episode(env, episode_seed(seed, dataset, index), sample_task(rng, "training"))
+            for index in range(count)]
 
 
 def _bridge_examples(seed, episodes, first_index: int, records: dict, texts: list, tick):
     for offset, episode in enumerate(episodes):
         index = first_index + offset
-        rng = _camera_rng(seed, "bridge_orig", index)
-        main, side = bridge_main_camera(rng), bridge_side_camera(rng)
+        main, side = episode_cameras(episode.seed, episode.view)    # the env's own cameras
         image_0, image_1, boxes = [], [], []
         for t in range(episode.num_steps):
             objects, gripper = episode.objects_at(t), episode.gripper_at(t)
@@ -112,7 +90,7 @@ def _bridge_examples(seed, episodes, first_index: int, records: dict, texts: lis
         file_path = f"/synthetic/bridge/scene_{index // EPISODES_PER_FILE:04d}.npy"
         episode_id = index % EPISODES_PER_FILE
         record = episode_record(episode, file_path=file_path, episode_id=episode_id,
-                                gripper_pixels=main.project(episode.states[:, :3]),
+                                gripper_pixels=main.project(episode.poses[:, :3]),
                                 bboxes=boxes, caption=episode.scene.describe())
         records.setdefault(file_path, {})[str(episode_id)] = record
         texts.append(episode.instruction)
@@ -138,7 +116,7 @@ def _taco_examples(seed, episodes, first_index: int, texts: list, tick):
         for t in range(episode.num_steps):
             objects = episode.objects_at(t)
             view = render_view(static, objects, episode.gripper_at(t), depth=True)
-            wrist = render_view(taco_wrist_camera(episode, t), objects, None, depth=True)
+            wrist = render_view(taco_wrist_camera(episode.states[t]), objects, None, depth=True)
             rgb_static.append(view.image)
             depth_static.append(view.depth)
             rgb_wrist.append(wrist.image)
@@ -176,7 +154,7 @@ def generate_world(out_dir: str, *, seed: int = 0, size: str | WorldSize = "smal
     splits: dict[str, dict[str, int]] = {}
 
     bridge_counts = _split_counts(sizes.bridge_episodes, "val")
-    bridge_eps = _split(_episodes(bridge_rng, sizes.bridge_episodes), bridge_counts)
+    bridge_eps = _split(_episodes(bridge_rng, sizes.bridge_episodes, seed, "bridge_orig"), bridge_counts)
     records: dict = {}
     bar.set_postfix_str("bridge_orig")
     first = {"train": 0, "val": bridge_counts["train"]}
@@ -186,7 +164,7 @@ def generate_world(out_dir: str, *, seed: int = 0, size: str | WorldSize = "smal
     splits["bridge_orig"] = bridge_counts
 
     bar.set_postfix_str("fractal20220817_data")
-    fractal_eps = _episodes(fractal_rng, sizes.fractal_episodes)
+    fractal_eps = _episodes(fractal_rng, sizes.fractal_episodes, seed, "fractal20220817_data")
     write_tfds("fractal20220817_data", DATASET_VERSIONS["fractal20220817_data"],
                schemas.fractal_features(), {"train": _fractal_examples(seed, fractal_eps, texts, tick)},
                data_dir=data_dir)
@@ -194,7 +172,7 @@ def generate_world(out_dir: str, *, seed: int = 0, size: str | WorldSize = "smal
 
     bar.set_postfix_str("taco_play")
     taco_counts = _split_counts(sizes.taco_episodes, "test")
-    taco_eps = _split(_episodes(taco_rng, sizes.taco_episodes), taco_counts)
+    taco_eps = _split(_episodes(taco_rng, sizes.taco_episodes, seed, "taco_play"), taco_counts)
     taco_first = {"train": 0, "test": taco_counts["train"]}
     write_tfds("taco_play", DATASET_VERSIONS["taco_play"], schemas.taco_features(),
                {name: _taco_examples(seed, eps, taco_first[name], texts, tick)
