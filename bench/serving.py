@@ -127,6 +127,7 @@ def run_http(args) -> dict:
                     rates.append(len(served) / elapsed)
                     batch_sizes.extend(served)
             out[str(clients)] = dict(summary(rates), mean_padded_batch=float(np.mean(batch_sizes)))
+            print(f"http {clients} clients: {json.dumps(out[str(clients)])}", file=sys.stderr, flush=True)
         out["server"] = size
     return out
 
@@ -170,6 +171,7 @@ def main() -> int:
             sys.stderr.write(done.stderr[-3000:])
             return done.returncode
         result["in_process_steps_per_s"] = json.loads(done.stdout.strip().splitlines()[-1])
+        print(f"in-process: {json.dumps(result['in_process_steps_per_s'])}", file=sys.stderr, flush=True)
     if args.only in (None, "http"):
         result["http_steps_per_s"] = run_http(args)
     for key in ("in_process_steps_per_s", "http_steps_per_s"):

@@ -5,11 +5,14 @@
 one generator call); a slot whose episode ends starts the next pending one. Results come back in
 the order the episodes were given.
 
->>> from ecot_jax.testing.stand_in_env import PointReachEnv, ScriptedReacher
->>> results = run_episodes([PointReachEnv(), PointReachEnv()], ScriptedReacher(),
-...                        [EpisodeSpec(seed) for seed in range(3)], max_steps=20)
->>> [(r.seed, r.success, r.reason) for r in results]
-[(0, True, 'success'), (1, True, 'success'), (2, True, 'success')]
+It is the robot side of a remote policy (`RemotePolicy`, no ML framework needed); the full
+closed-loop evaluation (suites, statistics, GIFs) is `ecot_jax.eval.closed_loop.run_closed_loop`.
+
+>>> from ecot_jax.testing.toy_env import ToyReachEnv, ToyExpert
+>>> envs = [ToyReachEnv(), ToyReachEnv()]
+>>> results = run_episodes(envs, ToyExpert(envs), [EpisodeSpec(seed) for seed in range(3)], max_steps=20)
+>>> [(r.seed, r.slot, r.success, r.reason) for r in results]
+[(0, 0, True, 'success'), (1, 1, True, 'success'), (2, 0, True, 'success')]
 """
 
 from __future__ import annotations

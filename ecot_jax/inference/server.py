@@ -81,6 +81,7 @@ def output_json(out: PolicyOutput) -> dict:
 class _Server(ThreadingHTTPServer):
     daemon_threads = True
     block_on_close = False
+    request_queue_size = 128  # listen backlog: a fleet connecting at once must not be reset (default 5)
 
     def __init__(self, address, handler, max_connections: int):
         super().__init__(address, handler)
