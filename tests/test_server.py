@@ -16,7 +16,7 @@ from PIL import Image
 from ecot_jax.client import wire
 from ecot_jax.client.http import PolicyClient, PolicyServerError
 from ecot_jax.inference.reuse import Freeze
-from ecot_jax.inference.server import PolicyServer, ServerLimits, exposure_warning, main
+from ecot_jax.inference.server import PolicyServer, ServerLimits, build_parser, exposure_warning, main
 from ecot_jax.testing.demo_policy import demo_policy
 from ecot_jax.testing.random_checkpoint import demo_checkpoint
 
@@ -264,10 +264,13 @@ def test_shared_token_and_exposure_warning(policy):
     assert "plain HTTP" in exposure_warning("0.0.0.0", "s3cret")
 
 
-def test_cli_user_errors_are_one_line_and_exit_2(tmp_path, capsys):
-    assert main(["--checkpoint", str(tmp_path / "missing")]) == 2
+def test_cli_user_errors_are_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    assert main(["--checkpoint", str(tmp_path / "missing"), "--host", "0.0.0.0"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: checkpoint directory") and "Traceback" not in err
+    assert err.startswith("warning: listening on 0.0.0.0: this server has no authentication")
+    assert "\nerror: checkpoint directory" in err and "Traceback" not in err
+    monkeypatch.setenv("ECOT_SERVER_TOKEN", "from-env")
+    assert build_parser().parse_args(["--checkpoint", "x"]).token == "from-env"
     assert main(["--checkpoint", str(tmp_path), "--max_batch", "0"]) == 2
     assert "--max_batch must be >= 1" in capsys.readouterr().err
 
