@@ -9,9 +9,9 @@ mixed: instructions of different lengths, half the rows generating a full chain 
 half only the low-level part after a frozen high-level prefix (as `--reuse freeze` does), so
 chain lengths differ within a batch.
 
-1. in-process: `ChainGenerator.generate` on B rows (a subprocess of its own); steps/s = B / the
-   call's wall time (tokenising, towers, decode, parsing), after one untimed warm-up per size;
-   median and range over `--repeats` calls.
+1. in-process: `ChainGenerator.generate` (a subprocess of its own) serving the same 32 rows (the
+   largest size) B at a time; steps/s = 32 / the wall time of all calls (tokenising, towers,
+   decode, parsing), after one untimed warm-up pass per size; median and range over `--repeats`.
 2. HTTP: `python -m ecot_jax.inference.server --reuse freeze --freeze_every 2` in its own process;
    B client threads (this process, JAX-free), each its own session, each stepping in a loop;
    steps/s = steps answered / wall time of a round of `--http_steps` steps per client, after
@@ -58,23 +58,39 @@ def run_in_process(args) -> dict:
 
     policy = ECoTPolicy.from_checkpoint(args.checkpoint, max_new_tokens=args.max_new_tokens, unnorm_key=args.unnorm_key)
     generator = policy.generator
-    images, instructions = observations(max(args.sizes), generator.image_size)
-    # Frozen prefixes: the high-level part of each row's own full chain.
+    rows = max(args.sizes)
+    images, instructions = observations(rows, generator.image_size)
+    # Frozen prefixes: the high-level part of a full chain the model wrote.
     full = generator.generate(images[:1], instructions[:1], [generator.full_prefix])
     frozen = high_level_prefix(full[0].chain_text) or generator.full_prefix
+    prefixes = [generator.full_prefix if i % 2 == 0 else frozen for i in range(rows)]
     out = {}
     for size in args.sizes:
-        prefixes = [generator.full_prefix if i % 2 == 0 else frozen for i in range(size)]
-        generator.generate(images[:size], instructions[:size], prefixes)  # warm-up: compiles
-        rates, tokens = [], []
+        # The same `rows` observations at every size, served `size` at a time, so every size does
+        # the same work (prompt lengths and chain lengths included).
+        chunks = [slice(start, start + size) for start in range(0, rows, size)]
+
+        def serve_all():
+            generations, prefill_s, decode_s = [], 0.0, 0.0
+            for chunk in chunks:
+                generations += generator.generate(images[chunk], instructions[chunk], prefixes[chunk])
+                prefill_s += generator.last_sample.prefill_s
+                decode_s += generator.last_sample.decode_s
+            return generations, prefill_s, decode_s
+
+        serve_all()  # warm-up: compiles every prompt bucket at this size
+        rates, prefills, decodes = [], [], []
         for _ in range(args.repeats):
             began = time.perf_counter()
-            generations = generator.generate(images[:size], instructions[:size], prefixes)
-            rates.append(size / (time.perf_counter() - began))
-            tokens.append(float(np.mean([g.num_tokens for g in generations])))
-        out[str(size)] = dict(summary(rates), mean_tokens_per_row=statistics.median(tokens),
-                              max_tokens_per_row=max(g.num_tokens for g in generations),
-                              min_tokens_per_row=min(g.num_tokens for g in generations))
+            generations, prefill_s, decode_s = serve_all()
+            rates.append(rows / (time.perf_counter() - began))
+            prefills.append(prefill_s / len(chunks))
+            decodes.append(decode_s / len(chunks))
+        tokens = [g.num_tokens for g in generations]
+        out[str(size)] = dict(summary(rates), rows=rows, calls=len(chunks),
+                              prefill_s_per_call=statistics.median(prefills),
+                              decode_s_per_call=statistics.median(decodes),
+                              tokens_per_row={"mean": float(np.mean(tokens)), "min": min(tokens), "max": max(tokens)})
     return out
 
 
