@@ -3,13 +3,6 @@
 Modules: `samplers` (greedy / temperature / top-p rules), `sampler` (prefill + while_loop decode),
 `generation` (prompts -> decoded chains and actions), `reuse` (reuse modes, background reasoner),
 `policy` (`ECoTPolicy`), `intervention` (LLM-built corrections), `batch` (evaluation batches),
-`server` / `client` (HTTP), `random_checkpoint` (random or memorised checkpoints for tests and demos).
+`server` (HTTP). Nothing is imported here, so `ecot_jax.inference.client` (the compatibility name of
+the JAX-free `ecot_jax.client.http`) stays free of JAX.
 """
-
-from ecot_jax.inference.policy import ECoTPolicy, PolicyOutput
-from ecot_jax.inference.reuse import Async, EveryStep, Freeze
-from ecot_jax.inference.sampler import SampleOutput, Sampler
-from ecot_jax.inference.samplers import Greedy, Temperature, TopP
-
-__all__ = ["Async", "ECoTPolicy", "EveryStep", "Freeze", "Greedy", "PolicyOutput", "SampleOutput", "Sampler",
-           "Temperature", "TopP"]
