@@ -38,3 +38,14 @@ def random_checkpoint_dir(tmp_path_factory, tiny_tokenizer_dir):
 
     return save_random_checkpoint(tmp_path_factory.mktemp("random_checkpoint") / "random", small_vla_config(),
                                   tiny_tokenizer_dir, example_norm_stats(), logit_scale=30.0)
+
+
+@pytest.fixture(scope="session")
+def demo_base_policy():
+    """`ECoTPolicy` on the memorised demo checkpoint, loaded once per session so every test module
+    reuses its compiled sampler programs (use `.with_options()` for fresh episode state)."""
+    from ecot_jax.inference.policy import ECoTPolicy
+    from ecot_jax.testing.random_checkpoint import demo_checkpoint
+
+    directory, _ = demo_checkpoint()
+    return ECoTPolicy.from_checkpoint(directory, unnorm_key="bridge_orig", max_new_tokens=160)

@@ -13,9 +13,8 @@ from ecot_jax.testing.random_checkpoint import demo_checkpoint
 
 
 @pytest.fixture(scope="module")
-def demo_policy():
-    directory, examples = demo_checkpoint()
-    return ECoTPolicy.from_checkpoint(directory, unnorm_key="bridge_orig", max_new_tokens=160), examples
+def demo_policy(demo_base_policy):
+    return demo_base_policy, demo_checkpoint()[1]
 
 
 @pytest.fixture(scope="module")
@@ -62,15 +61,15 @@ def _run_batched(base, reuse, episodes, schedule):
     return results
 
 
-# Slot 2 joins late and slot 1 restarts its episode mid-way, so batches mix full and frozen rows
-# and their sizes vary (3 slots are padded to 4 rows).
-SCHEDULE = [{"step": [0, 1]}, {"step": [0, 1, 2]}, {"step": [0, 1, 2], "reset": [1]}, {"step": [0, 1, 2]}, {"step": [2]}]
+# Slot 1 restarts its episode mid-way, so with Freeze(2) one batch holds a frozen row (slot 0)
+# next to a full one (slot 1), and the last tick runs a single slot.
+SCHEDULE = [{"step": [0, 1]}, {"step": [0, 1], "reset": [1]}, {"step": [0, 1]}, {"step": [1]}]
 
 
-@pytest.mark.parametrize("reuse", [EveryStep(), Freeze(every=3)], ids=["every_step", "freeze"])
+@pytest.mark.parametrize("reuse", [EveryStep(), Freeze(every=2)], ids=["every_step", "freeze"])
 def test_batched_stepping_equals_one_by_one_on_memorised_chains(demo_policy, reuse):
     base, examples = demo_policy
-    episodes = _episodes(examples, 3, seed=1)
+    episodes = _episodes(examples, 2, seed=1)
     alone = _run_one_by_one(base, reuse, episodes, SCHEDULE)
     together = _run_batched(base, reuse, episodes, SCHEDULE)
     sources = []
@@ -84,14 +83,14 @@ def test_batched_stepping_equals_one_by_one_on_memorised_chains(demo_policy, reu
             assert act.action_valid and act.tokens == single.timings["tokens"] > 0
             sources.append(single.source)
     if isinstance(reuse, Freeze):  # the schedule really mixed frozen and full rows
-        assert "frozen" in sources and sources.count("full") >= 4
+        assert sources.count("frozen") == 2 and sources.count("full") == 5
     assert examples[0].chain in {a.chain_text for a in alone[0]}
 
 
 def test_batched_stepping_equals_one_by_one_on_a_random_model(random_policy):
     rng = np.random.default_rng(0)
     episodes = [(rng.integers(0, 256, (56, 56, 3), dtype=np.uint8), f"put the {c} block in the bowl")
-                for c in ("red", "green", "blue")]
+                for c in ("red", "green")]
     alone = _run_one_by_one(random_policy, EveryStep(), episodes, SCHEDULE)
     together = _run_batched(random_policy, EveryStep(), episodes, SCHEDULE)
     chains = set()

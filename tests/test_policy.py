@@ -19,9 +19,8 @@ def demo():
 
 
 @pytest.fixture(scope="module")
-def base_policy(demo):
-    directory, _ = demo
-    return ECoTPolicy.from_checkpoint(directory, unnorm_key="bridge_orig", max_new_tokens=160)
+def base_policy(demo_base_policy):
+    return demo_base_policy  # from_checkpoint(demo dir, unnorm_key="bridge_orig", max_new_tokens=160), shared
 
 
 @pytest.fixture
