@@ -110,6 +110,17 @@ def test_frames_survive_garbage_chains(chain):
     assert (np.asarray(frame)[:64, :64] == 77).mean() > 0.5  # the camera image is there, under the drawing
 
 
+def test_frames_draw_the_chain_boxes_and_gripper_points():
+    from ecot_jax.eval.closed_loop_frames import BOX_COLOR, POINT_COLOR
+
+    chain = "TASK: t VISIBLE OBJECTS: the cup [10, 20, 40, 50] GRIPPER POSITION: [30, 5, 32, 6]"
+    frame = np.asarray(draw_step(np.full((64, 64, 3), 77, np.uint8), chain, instruction="t", step=0,
+                                 action=np.zeros(7), action_valid=True))
+    assert (frame[20:51, 10] == BOX_COLOR).all(axis=-1).sum() >= 25  # the box's left edge
+    assert (frame[:12, 25:37] == POINT_COLOR).all(axis=-1).any()       # the first gripper point
+    assert (frame[30:45, 15:35] == 77).all()                           # the box is an outline
+
+
 def test_box_and_point_sanitizing():
     assert sanitize_box((60, 50, -10, 200), width=64, height=64) == (0.0, 50.0, 60.0, 63.0)
     assert sanitize_box((1, 2, 3), width=64, height=64) is None

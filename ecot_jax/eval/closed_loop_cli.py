@@ -3,10 +3,9 @@ reuse mode, or the scripted expert), run every suite and view of a world in lock
 write `OUT/closed_loop.json`, the GIFs and `OUT/index.html`, and print the table. With `compare`
 a second checkpoint runs on the same seeds into `OUT/compare/` and the page shows both.
 
->>> settings = ClosedLoopSettings(policy="expert", suites=("in_distribution",), episodes=4, out="out")
->>> report = run_closed_loop_eval(settings)                   # the tabletop simulator
->>> report["suites"]["in_distribution"]["train"]["success_rate"]
-1.0
+    settings = ClosedLoopSettings(policy="expert", suites=("in_distribution",), episodes=4, out="out")
+    report = run_closed_loop_eval(settings)                   # the tabletop simulator
+    report["suites"]["in_distribution"]["train"]["success_rate"]   # 1.0
 """
 
 from __future__ import annotations
@@ -114,6 +113,20 @@ def _views(settings: ClosedLoopSettings) -> tuple[str, ...]:
     return VIEW_CHOICES[settings.view]
 
 
+def _warm_up(policy, world: World, specs: list[EpisodeSpec], batch: int) -> float:
+    """One full-batch act before the run, so the first compile is not counted in policy steps/s."""
+    import time
+
+    began = time.perf_counter()
+    spec = specs[0]
+    observation = world.make_env(spec.view).reset(spec.seed, spec.task)
+    slots = list(range(min(batch, len(specs))))
+    policy.reset(slots)
+    policy.act(slots, [observation] * len(slots))
+    policy.reset(slots)
+    return time.perf_counter() - began
+
+
 def _run_policy(label: str, source: str | None, settings: ClosedLoopSettings, world: World,
                 specs: list[EpisodeSpec], out_dir: Path) -> dict:
     if source is None:
@@ -121,8 +134,10 @@ def _run_policy(label: str, source: str | None, settings: ClosedLoopSettings, wo
     else:
         local, meta = checkpoint_policy(source, settings)
         make_policy = lambda envs: local  # noqa: E731  (one model for every view)
+        warm_up_s = _warm_up(local, world, specs, settings.batch)
         described = {"policy": "checkpoint", "checkpoint": str(source), "chain_layout": meta.get("chain_layout"),
-                     "step": meta.get("step"), "unnorm_key": local.policy.unnorm_key, "reasoning": settings.reasoning}
+                     "step": meta.get("step"), "unnorm_key": local.policy.unnorm_key, "reasoning": settings.reasoning,
+                     "warm_up_s": warm_up_s}
     try:
         result = run_closed_loop(specs, world.make_env, make_policy, batch=settings.batch, max_steps=settings.max_steps,
                                  gif_episodes=settings.gif_episodes, out_dir=out_dir, progress=settings.progress)

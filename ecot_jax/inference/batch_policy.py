@@ -6,11 +6,10 @@ episode state (step counter, frozen chain, background chain). An answer without 
 comes back as `action_valid=False` with a zero action, as the protocol says (the runner turns it
 into a zero-motion step and counts it).
 
->>> policy = LocalBatchPolicy(ECoTPolicy.from_checkpoint("runs/tiny", reuse=Freeze(5)))
->>> policy.reset([0, 1])
->>> acts = policy.act([0, 1], [obs_a, obs_b])       # ecot_jax.client.protocols.Observation each
->>> acts[0].action.shape, acts[0].chain_text[:5], acts[0].tokens
-((7,), 'TASK:', 131)
+    policy = LocalBatchPolicy(ECoTPolicy.from_checkpoint("runs/tiny", reuse=Freeze(5)))
+    policy.reset([0, 1])
+    acts = policy.act([0, 1], [obs_a, obs_b])       # ecot_jax.client.protocols.Observation each
+    acts[0].action.shape, acts[0].chain_text[:5], acts[0].tokens    # ((7,), 'TASK:', 131)
 """
 
 from __future__ import annotations

@@ -5,12 +5,12 @@ checkpoints share one layout), choosing the dataset statistics (`unnorm_key`), p
 state for many envs stepped in lockstep (`step_batch`), the reasoning-reuse modes (`EveryStep`,
 `Freeze`, `Async`, carried out by their planners in `reuse.py`) and human correction of the chain.
 
->>> policy = ECoTPolicy.from_checkpoint("ckpt/ecot-bridge", unnorm_key="bridge_orig", reuse=Freeze(5))
->>> out = policy.step(image, "put the carrot on the plate")       # image: uint8[H, W, 3]
->>> out.chain_text[:40], out.action.shape, out.source
-('TASK: put the carrot on the plate PLAN: ', (7,), 'full')
->>> policy.correct("TASK: put the carrot on the plate PLAN: grasp carrot, move to plate", hold_steps=3,
-...                scope="high_level")                            # the next 3 steps force this plan
+    policy = ECoTPolicy.from_checkpoint("ckpt/ecot-bridge", unnorm_key="bridge_orig", reuse=Freeze(5))
+    out = policy.step(image, "put the carrot on the plate")       # image: uint8[H, W, 3]
+    out.chain_text[:40], out.action.shape, out.source
+    # -> ('TASK: put the carrot on the plate PLAN: ', (7,), 'full')
+    policy.correct("TASK: put the carrot on the plate PLAN: grasp carrot, move to plate", hold_steps=3,
+                   scope="high_level")                            # the next 3 steps force this plan
 """
 
 from __future__ import annotations
