@@ -167,6 +167,25 @@ SCHEMAS = {
     ),
 }
 
+# Datasets outside the OXE magic soup, written with the same helpers (name -> schema as above).
+EXTRA_SCHEMAS = {
+    "libero_spatial_no_noops": (  # OpenVLA's regenerated LIBERO RLDS (`modified_libero_rlds`)
+        "1.0.0",
+        _rlds_step(
+            {"image": _image(32, 32), "wrist_image": _image(32, 32), "state": _vec(8), "joint_state": _vec(7)},
+            _vec(7),
+            language_instruction=F.Text(),
+            discount=_scalar(),
+        ),
+        {"file_path": F.Text()},
+    ),
+}
+
+
+def _schema(name: str):
+    return SCHEMAS[name] if name in SCHEMAS else EXTRA_SCHEMAS[name]
+
+
 # Gripper patterns per episode index (length >= the longest episode).
 RELATIVE_GRIPPER = [  # +1 close, -1 open, 0 keep (RT-1 style)
     [0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0],
@@ -225,13 +244,15 @@ def _set_gripper(name: str, step: dict, episode: int, t: int) -> None:
         action["gripper_closedness_action"] = np.array([2.0 * continuous - 1.0], F32)
     elif name == "viola":
         action["gripper_closedness_action"] = F32(2.0 * continuous - 1.0)
+    elif name.startswith("libero_"):  # -1 open .. +1 close, continuous
+        action[-1] = 1.0 - 2.0 * continuous
     elif name == "bc_z":
         action["future/target_close"] = np.full((10,), int(continuous > 0.5), np.int64)
 
 
 def make_episodes(name: str, seed: int = 0) -> list[dict]:
     """The raw episodes (python / numpy values) written for `name`."""
-    _, step_features, metadata_features = SCHEMAS[name]
+    _, step_features, metadata_features = _schema(name)
     rng = np.random.default_rng(seed)
     episodes = []
     for i, length in enumerate(EPISODE_LENGTHS):
@@ -272,7 +293,7 @@ def write_fixture(name: str, data_dir: str, seed: int = 0, episodes: list[dict] 
 
     `disable_shuffling=True` writes an ordered build, as some real RLDS conversions are.
     """
-    version, step_features, metadata_features = SCHEMAS[name]
+    version, step_features, metadata_features = _schema(name)
     top = {"steps": F.Dataset(step_features)}
     if metadata_features is not None:
         top["episode_metadata"] = F.FeaturesDict(metadata_features)

@@ -152,6 +152,10 @@ _SPECS = [
     _spec("fmb_dataset", T.fmb_dataset, _views("image_side_1", "image_side_2", "image_wrist_1"), ["proprio"],
           _S.POS_EULER, depth=_views("image_side_1_depth", "image_side_2_depth", "image_wrist_1_depth")),
     _spec("dobbe", T.dobbe, _views("wrist_image"), ["proprio"], _S.POS_EULER),
+] + [  # LIBERO, as OpenVLA regenerated it (no no-op steps, 256x256, rotated 180 degrees)
+    _spec(f"libero_{suite}_no_noops", T.libero, _views("image", None, "wrist_image"), ["EEF_state", "gripper_state"],
+          _S.POS_EULER)
+    for suite in ("spatial", "object", "goal", "10")
 ]
 
 OXE_DATASETS: dict[str, DatasetSpec] = {spec.name: spec for spec in _SPECS}

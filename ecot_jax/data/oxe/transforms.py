@@ -158,6 +158,17 @@ def _inverted_clipped_gripper_action(trajectory: dict) -> dict:
     return trajectory
 
 
+def libero(trajectory: dict) -> dict:
+    """LIBERO (OpenVLA's regenerated `libero_*_no_noops` RLDS): the gripper command is -1 open /
+    +1 close, clipped to [0, 1] and inverted (1 = open); state is EEF xyz + axis-angle (6) then
+    the two finger joints (2)."""
+    trajectory = _inverted_clipped_gripper_action(trajectory)
+    state = trajectory["observation"]["state"]
+    trajectory["observation"]["EEF_state"] = state[:, :6]
+    trajectory["observation"]["gripper_state"] = state[:, -2:]
+    return trajectory
+
+
 def austin_buds(trajectory: dict) -> dict:
     trajectory = _inverted_clipped_gripper_action(trajectory)
     trajectory["observation"]["state"] = trajectory["observation"]["state"][:, :8]
