@@ -25,7 +25,7 @@ import dataclasses
 import os
 import queue
 import threading
-from typing import Iterator
+from typing import Iterator, Mapping
 
 import jax
 import numpy as np
@@ -52,6 +52,7 @@ class LoaderCounters:
     truncations: int = 0             # chains the batcher had to cut to fit max_tokens
     vlm_truncations: int = 0         # conversations cut at max_tokens
     dropped: int = 0                 # rows the batcher could not fit at all
+    vlm_bad_images: int = 0          # vision-language rows skipped: their image cannot be decoded
     batches: int = 0
 
 
@@ -69,14 +70,20 @@ class HostBatcher:
     """Numpy robot frames + VLM rows -> one host's section-3 batch (numpy)."""
 
     def __init__(self, data_config, batcher, mixture: mixtures.Mixture,
-                 reasoning: ReasoningLookup | None, vlm: VLMSource | None, seed: int):
+                 reasoning: ReasoningLookup | Mapping[str, ReasoningLookup] | None, vlm: VLMSource | None,
+                 seed: int):
+        """`reasoning`: one lookup for every reasoning entry, or one per entry name."""
         from ecot_jax.text import chains  # the text layer; imported late so data/ stays light
 
         self._chains = chains
         self.config = data_config
         self.batcher = batcher
         self.mixture = mixture
-        self.reasoning = reasoning
+        if isinstance(reasoning, Mapping):
+            self.reasoning_by_entry = dict(reasoning)
+        else:
+            self.reasoning_by_entry = {entry.name: reasoning for entry in mixture.entries
+                                       if entry.reasoning and reasoning is not None}
         self.vlm = vlm
         self.seed = seed
         self.counters = LoaderCounters()
@@ -95,10 +102,11 @@ class HostBatcher:
 
     def chain_for(self, frame: dict, dataset_id: int, example_key: tuple) -> str:
         entry = self.mixture.entries[dataset_id]
-        if not entry.reasoning or self.reasoning is None:
+        lookup = self.reasoning_by_entry.get(entry.name) if entry.reasoning else None
+        if lookup is None:
             return ""
         step = int(frame["raw_step"] if self.join_key == "raw_step" else frame["timestep"])
-        step_reasoning, features = self.reasoning.step(frame["file_path"], frame["episode_id"], step)
+        step_reasoning, features = lookup.step(frame["file_path"], frame["episode_id"], step)
         if step_reasoning is None:
             return ""
         drop = self._chains.sample_dropped_tags(self.dropout, self.seed, example_key, self.layout)
@@ -132,7 +140,7 @@ class HostBatcher:
         counters = self.counters
         counters.robot_rows += rows
         counters.chains_present += sum(bool(chain) for chain in chains)
-        counters.reasoning_rows += sum(self.mixture.entries[i].reasoning for i in dataset_ids)
+        counters.reasoning_rows += sum(self.mixture.names[i] in self.reasoning_by_entry for i in dataset_ids)
         counters.truncations += int(tokens.num_truncated_chains)
         counters.dropped += int(tokens.num_dropped)
         counters.frames_per_dataset.update(self.mixture.names[i] for i in dataset_ids)
@@ -140,10 +148,12 @@ class HostBatcher:
                      dataset_ids)
 
     def _vlm_part(self, vlm: dict) -> dict[str, np.ndarray]:
+        self.vlm.check_bad_images()  # corrupt image files were skipped; too many is an error
         examples = [self.vlm.examples[int(index)] for index in vlm["index"]]
         tokens = self.batcher.vlm([list(example.turns) for example in examples])
         rows = len(examples)
         self.counters.vlm_rows += rows
+        self.counters.vlm_bad_images = len(self.vlm.bad_images)
         self.counters.vlm_truncations += int(tokens.num_truncated_conversations)
         self.counters.dropped += int(tokens.num_dropped)
         actions = np.zeros((rows, self._action_horizon(), 7), np.float32)
@@ -291,6 +301,30 @@ def _reasoning_lookup(json_path: str, directory: str) -> ReasoningLookup:
     return _SOURCES[key]
 
 
+def entry_reasoning_json(entry: mixtures.MixtureEntry, data_config) -> str:
+    """The reasoning JSON of one reasoning entry: its own file (relative paths under
+    `config.data.root`), else `config.data.reasoning_json` (the Bridge-ECoT default)."""
+    if entry.reasoning_json:
+        path = os.path.expanduser(entry.reasoning_json)
+        return path if os.path.isabs(path) else os.path.join(data_config.root, path)
+    if not data_config.get("reasoning_json", ""):
+        raise ValueError(f"mixture entry {entry.name!r} carries reasoning but names no file, and "
+                         "config.data.reasoning_json is empty: set it (or the entry's reasoning_json)")
+    return data_config.reasoning_json
+
+
+def reasoning_lookups(mixture: mixtures.Mixture, data_config) -> dict[str, ReasoningLookup]:
+    """`{entry name: lookup}` of every reasoning entry; entries sharing a file share its lookup."""
+    lookups = {}
+    for entry in mixture.entries:
+        if entry.reasoning:
+            lookups[entry.name] = _reasoning_lookup(entry_reasoning_json(entry, data_config), cache_dir(data_config))
+    for lookup in {id(lookup): lookup for lookup in lookups.values()}.values():
+        users = [name for name, other in lookups.items() if other is lookup]
+        print(f"reasoning for {', '.join(users)}: {lookup.summary()}", flush=True)
+    return lookups
+
+
 def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = True) -> Loader:
     """Builds the whole pipeline of `config.data` (docs/interfaces.md section 4)."""
     mixture = mixtures.get_mixture(data_config.mixture)
@@ -326,10 +360,7 @@ def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = Tr
                                     num_shards=jax.process_count(), num_parallel_calls=vlm_threads)
         vlm_ds = vlm_ds.batch(vlm_rows, drop_remainder=True)
 
-    reasoning = None
-    if any(entry.reasoning for entry in mixture.entries) and robot_rows:
-        reasoning = _reasoning_lookup(data_config.reasoning_json, cache_dir(data_config))
-        print(f"reasoning {data_config.reasoning_json}: {reasoning.coverage}", flush=True)
+    reasoning = reasoning_lookups(mixture, data_config) if robot_rows else {}
 
     # Checks chain_layout / reasoning_join now, before the robot pipeline is built.
     host_batcher = HostBatcher(data_config, batcher, mixture, reasoning, vlm_source, seed)
@@ -362,9 +393,22 @@ def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = Tr
                 yield None
         yield from dataset.prefetch(PREFETCH_BATCHES).with_options(options).as_numpy_iterator()
 
+    def robot_batches() -> Iterator[dict | None]:
+        if robot_ds is None:
+            yield from numpy_batches(None, robot_options)
+        from ecot_jax.data import rlds
+
+        tfds_dir = resolve_tfds_dir(data_config.root)
+        builders = lambda: [rlds.open_builder(name, tfds_dir)  # noqa: E731  (only after a failure)
+                            for name in dict.fromkeys(entry.rlds_name for entry in mixture.entries)]
+        try:
+            yield from numpy_batches(robot_ds, robot_options)
+        except tf.errors.DataLossError:
+            with rlds.naming_corrupt_files(builders()):
+                raise
+
     def host_batches() -> Iterator[dict[str, np.ndarray]]:
-        for robot, vlm in zip(numpy_batches(robot_ds, robot_options),
-                              numpy_batches(vlm_ds, vlm_options)):
+        for robot, vlm in zip(robot_batches(), numpy_batches(vlm_ds, vlm_options)):
             yield host_batcher(robot, vlm)
 
     return Loader(host_batches(), mesh, mixture.names, statistics, host_batcher.counters, shares,

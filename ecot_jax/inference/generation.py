@@ -8,10 +8,13 @@ A generated robot answer is `<reasoning> ACTION: ▁ a1 .. a7 </s>`; the action 
 before EOS. (The reference HF `predict_action` took the last 7 ids *including* EOS, losing one
 action dimension; `eos_in_action=True` reproduces that, for comparisons only.)
 
->>> generator = ChainGenerator(sampler, tokenizer, prompt_style="vicuna", chain_layout="released")
->>> [g] = generator.generate(images, ["put the cup away"], ["TASK:"])
->>> g.chain_text[:30], g.action_ids.shape, g.action_valid
-('TASK: put the cup away PLAN: ', (7,), True)
+With a `Sampler` and the checkpoint's tokenizer,
+`ChainGenerator(sampler, tokenizer, prompt_style="vicuna", chain_layout="released")` and
+`[g] = generator.generate(images, ["put the cup away"], ["TASK:"])` give a `Generation` with
+`g.chain_text` like "TASK: put the cup away PLAN: ...", `g.action_ids` int32[7] and
+`g.action_valid`. Generated ids are untrusted: `decode_generation` turns any ids into a
+`Generation` with `problems`, never an exception; instructions that are not text, empty, or too
+long for the model's context are a ValueError (`checked_prompt_ids`).
 """
 
 from __future__ import annotations
@@ -27,6 +30,26 @@ from ecot_jax.text.batches import TokenBatcher
 from ecot_jax.text.chains import ParsedChain, Tag, parse_chain, tag_spans
 
 ACTION_DIM = 7
+# Prismatic / OpenVLA's Llama context (`model_max_length` of their tokenizer): used when the
+# tokenizer states none.
+DEFAULT_CONTEXT_TOKENS = 2048
+
+
+def check_instruction(instruction) -> str:
+    """A robot instruction must be non-empty text; anything else is the caller's error.
+
+    >>> check_instruction(5)
+    Traceback (most recent call last):
+    ...
+    ValueError: instruction must be a string (the task in words), got int 5
+    """
+    if not isinstance(instruction, str):
+        raise ValueError(f"instruction must be a string (the task in words), got "
+                         f"{type(instruction).__name__} {instruction!r:.60}")
+    if not instruction.strip():
+        raise ValueError(f"instruction is empty ({instruction!r}); pass the task in words, "
+                         "e.g. 'put the carrot on the plate'")
+    return instruction
 
 
 def prepare_image(image: np.ndarray, size: int) -> np.ndarray:
@@ -118,17 +141,35 @@ class ChainGenerator:
         """The prefix that starts a fresh answer: `TASK:` with reasoning, nothing without."""
         return Tag.TASK.value if self.reasoning else ""
 
+    @property
+    def context_tokens(self) -> int:
+        """The model's context: the tokenizer's `model_max_length`, else DEFAULT_CONTEXT_TOKENS."""
+        limit = getattr(self.tokenizer, "model_max_length", None)
+        return int(limit) if isinstance(limit, int) and 0 < limit < 1 << 24 else DEFAULT_CONTEXT_TOKENS
+
+    def checked_prompt_ids(self, instructions: Sequence[str], prefixes: Sequence[str],
+                           max_new_tokens: int | None = None) -> list[list[int]]:
+        """`prompt_ids`, after refusing (ValueError) an instruction that is not text or is empty,
+        and a prompt that leaves no room in the context for the image patches and the token
+        budget: a model is never run past its context."""
+        for instruction in instructions:
+            check_instruction(instruction)
+        prompts = self.prompt_ids(instructions, prefixes)
+        budget = self.sampler.max_new_tokens if max_new_tokens is None else int(max_new_tokens)
+        room = self.context_tokens - int(self.sampler.num_patches) - budget
+        for instruction, prompt in zip(instructions, prompts):
+            if len(prompt) > room:
+                raise ValueError(
+                    f"instruction {instruction[:60]!r}{'...' if len(instruction) > 60 else ''} makes a "
+                    f"{len(prompt)}-token prompt; with {self.sampler.num_patches} image patches and "
+                    f"{budget} new tokens that passes the model's {self.context_tokens}-token context. "
+                    f"Shorten it (prompts of up to {max(room, 0)} tokens fit) or lower max_new_tokens")
+        return prompts
+
     def prompt_ids(self, instructions: Sequence[str], prefixes: Sequence[str]) -> list[list[int]]:
         if not self.reasoning and any(prefixes):
             raise ValueError(f"chain_layout 'none' (action-only checkpoint) cannot force reasoning prefixes, got {list(prefixes)}")
         return self.batcher.inference_prompts(list(instructions), list(prefixes))
-
-    def _decode_answer(self, prefix_ids: list[int], generated: list[int]) -> str:
-        # Decode prefix + generation together (tokenizers treat a leading "▁" specially) and keep
-        # the part after the prefix's own decoding.
-        head = self.tokenizer.decode(prefix_ids, skip_special_tokens=False)
-        both = self.tokenizer.decode(prefix_ids + generated, skip_special_tokens=False)
-        return both[len(head):] if both.startswith(head) else both
 
     def generate(self, images: np.ndarray, instructions: Sequence[str], prefixes: Sequence[str], *,
                  rng=None, max_new_tokens: int | None = None) -> list[Generation]:
@@ -136,28 +177,50 @@ class ChainGenerator:
         if not len(images) == len(instructions) == len(prefixes):
             raise ValueError(f"generate: {len(images)} images, {len(instructions)} instructions and "
                              f"{len(prefixes)} prefixes; they must match")
+        prompts = self.checked_prompt_ids(instructions, prefixes, max_new_tokens)
         images = np.stack([prepare_image(im, self.image_size) for im in images])
-        prompts = self.prompt_ids(instructions, prefixes)
         bare = self.prompt_ids(instructions, [""] * len(instructions)) if self.reasoning else prompts
         out = self.sampler(prompts, images, rng=rng, max_new_tokens=max_new_tokens)
         self.last_sample = out
         results = []
         for row, (prompt, prefix) in enumerate(zip(prompts, prefixes)):
-            generated = out.row(row)
-            finished = bool(out.finished[row])
             prefix_ids = prompt[len(bare[row]):] if self.reasoning else []
-            body = generated[:-1] if finished else generated  # without EOS
-            text = prefix + self._decode_answer(prefix_ids, body) if self.reasoning else ""
-            action_ids, valid, problems = split_action(generated, self.sampler.eos_id, finished,
-                                                       self.action_tokenizer, self.eos_in_action)
-            parsed = parse_chain(text, self.chain_layout) if self.reasoning else ParsedChain()
-            results.append(Generation(
-                forced_prefix=prefix, text=text, chain_text=chain_before_action(text), parsed=parsed,
-                generated_ids=np.asarray(generated, np.int32), action_ids=action_ids,
-                normalized_action=self.action_tokenizer.decode(action_ids), action_valid=valid,
-                finished=finished, problems=tuple(problems + (parsed.problems if self.reasoning else [])),
-            ))
+            results.append(self.decode_generation(prefix, prefix_ids, out.row(row), bool(out.finished[row])))
         return results
+
+    def decode_generation(self, prefix: str, prefix_ids: Sequence[int], generated: Sequence[int],
+                          finished: bool) -> Generation:
+        return decode_generation(self.tokenizer, self.action_tokenizer, chain_layout=self.chain_layout,
+                                 eos_id=self.sampler.eos_id, prefix=prefix, prefix_ids=prefix_ids,
+                                 generated=generated, finished=finished, eos_in_action=self.eos_in_action)
+
+
+def decode_generation(tokenizer, action_tokenizer: ActionTokenizer, *, chain_layout: str, eos_id: int, prefix: str,
+                      prefix_ids: Sequence[int], generated: Sequence[int], finished: bool,
+                      eos_in_action: bool = False) -> Generation:
+    """One row's generated ids -> its `Generation`. The ids are untrusted (any ids, in any order,
+    out-of-vocabulary ones included): the text, parse and action come back with `problems`,
+    never an exception."""
+    reasoning = chain_layout != "none"
+    generated = [int(i) for i in generated]
+    body = generated[:-1] if finished else generated  # without EOS
+    text = prefix + _decode_answer(tokenizer, list(prefix_ids), body) if reasoning else ""
+    action_ids, valid, problems = split_action(generated, eos_id, finished, action_tokenizer, eos_in_action)
+    parsed = parse_chain(text, chain_layout) if reasoning else ParsedChain()
+    return Generation(
+        forced_prefix=prefix, text=text, chain_text=chain_before_action(text), parsed=parsed,
+        generated_ids=np.asarray(generated, np.int32), action_ids=action_ids,
+        normalized_action=action_tokenizer.decode(action_ids), action_valid=valid,
+        finished=finished, problems=tuple(problems + (parsed.problems if reasoning else [])),
+    )
+
+
+def _decode_answer(tokenizer, prefix_ids: list[int], generated: list[int]) -> str:
+    # Decode prefix + generation together (tokenizers treat a leading "▁" specially) and keep
+    # the part after the prefix's own decoding.
+    head = tokenizer.decode(prefix_ids, skip_special_tokens=False)
+    both = tokenizer.decode(prefix_ids + generated, skip_special_tokens=False)
+    return both[len(head):] if both.startswith(head) else both
 
 
 def chain_before_action(text: str) -> str:
