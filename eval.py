@@ -42,6 +42,8 @@ flags.DEFINE_integer("gif_episodes", None, "Episodes to draw (offline: 4 in all;
 flags.DEFINE_boolean("closed_loop", False, "Run episodes in the tabletop simulator instead of the offline eval.")
 flags.DEFINE_enum("policy", "checkpoint", ["checkpoint", "expert"], "Closed loop: --checkpoint's policy or the "
                   "scripted expert (no checkpoint).")
+flags.DEFINE_string("env", "tabletop", "Closed loop: the built-in tabletop simulator, or a benchmark adapter: "
+                    "simpler:<task> (e.g. simpler:widowx_put_eggplant_in_basket) or libero:<suite> (e.g. libero:libero_spatial).")
 flags.DEFINE_string("suites", "all", "Closed loop: comma-separated suites, or all.")
 flags.DEFINE_enum("view", "train", ["train", "ood", "both"], "Closed loop: camera view(s).")
 flags.DEFINE_enum("reasoning", "every_step", ["every_step", "freeze", "async"], "Closed loop: reasoning reuse mode.")
@@ -73,7 +75,7 @@ def _closed_loop() -> int:
     from ecot_jax.eval.closed_loop_cli import ClosedLoopSettings, run_closed_loop_eval
 
     settings = ClosedLoopSettings(
-        checkpoint=FLAGS.checkpoint, policy=FLAGS.policy, suites=FLAGS.suites,
+        checkpoint=FLAGS.checkpoint, env=FLAGS.env, policy=FLAGS.policy, suites=FLAGS.suites,
         episodes=FLAGS.episodes if FLAGS["episodes"].present else 50, out=FLAGS.out, view=FLAGS.view,
         reasoning=FLAGS.reasoning, freeze_every=FLAGS.freeze_every, batch=FLAGS.batch, compare=FLAGS.compare,
         unnorm_key=FLAGS.unnorm_key, max_new_tokens=FLAGS.max_new_tokens, dtype=FLAGS.dtype, step=FLAGS.step,

@@ -47,9 +47,38 @@ def tabletop_world() -> World:
     return World("tabletop", tuple(SUITES), specs, lambda view: TabletopEnv(view=view), ExpertBatchPolicy)
 
 
+def adapter_world(env_spec: str) -> World:
+    """A benchmark behind an adapter (`simpler:<task>`, `libero:<suite>`; `ecot_jax.sim.adapters`):
+    one suite named after the task, seeds `first_seed ...` picking layouts / initial states, the
+    benchmark's own camera (no OOD view) and no scripted expert."""
+    from ecot_jax.sim.adapters import make_env
+
+    kind, _, name = env_spec.partition(":")
+    if not name:
+        raise ValueError(f"--env={env_spec!r}: name a task or suite, e.g. simpler:widowx_put_eggplant_in_basket "
+                         "or libero:libero_spatial")
+
+    def specs(suite, view, episodes, first_seed):
+        if view != "train":
+            raise ValueError(f"--env={env_spec}: the benchmark has its own camera only; use --view=train")
+        return [EpisodeSpec(suite, view, first_seed + i, None) for i in range(episodes)]
+
+    def no_expert(envs):
+        raise ValueError(f"--policy=expert is the built-in tabletop world's scripted expert; {env_spec} has none")
+
+    make_env(env_spec)  # fails now, naming what to install, if the benchmark is missing
+    return World(env_spec, (name,), specs, lambda view: make_env(env_spec), no_expert)
+
+
+def world_for(env_spec: str) -> World:
+    """`tabletop` (the built-in simulator) or an adapter spec."""
+    return tabletop_world() if env_spec in ("", "tabletop") else adapter_world(env_spec)
+
+
 @dataclasses.dataclass(frozen=True)
 class ClosedLoopSettings:
     checkpoint: str | None = None
+    env: str = "tabletop"  # or "simpler:<task>" / "libero:<suite>" (ecot_jax.sim.adapters)
     policy: str = "checkpoint"  # "checkpoint" | "expert"
     suites: tuple[str, ...] | str = "all"
     episodes: int = 50
@@ -159,7 +188,7 @@ def run_closed_loop_eval(settings: ClosedLoopSettings, world: World | None = Non
         raise ValueError("--closed_loop needs --checkpoint=DIR, or --policy=expert for the scripted expert")
     if settings.episodes < 1:
         raise ValueError(f"--episodes must be >= 1 for the closed loop, got {settings.episodes}")
-    world = world or tabletop_world()
+    world = world or world_for(settings.env)
     suites, views = _suites(settings, world), _views(settings)
     specs = [spec for view in views for suite in suites
              for spec in world.specs(suite, view, settings.episodes, settings.first_seed)]
