@@ -42,15 +42,13 @@ def main(argv):
                             dataset=FLAGS.dataset, unnorm_key=FLAGS.unnorm_key, episodes=FLAGS.episodes or None,
                             batch_size=FLAGS.batch_size, max_new_tokens=FLAGS.max_new_tokens, dtype=FLAGS.dtype,
                             step=FLAGS.step, gif_episodes=FLAGS.gif_episodes)
-    try:
-        report = evaluate(settings)
-    except (ValueError, FileNotFoundError) as error:
-        print(f"eval.py: {error}", file=sys.stderr)
-        return 1
+    report = evaluate(settings)  # user errors become one `error:` paragraph in ecot_jax.cli
     print(json.dumps(report["metrics"], indent=1))
     print(f"report: {os.path.join(settings.out, 'report.json')}  images: {len(report['images'])}", file=sys.stderr)
     return 0
 
 
 if __name__ == "__main__":
-    app.run(main)
+    from ecot_jax import cli
+
+    sys.exit(cli.run(cli.absl_main(main), prog="eval.py"))

@@ -4,9 +4,13 @@
     python train.py --config=configs/bridge_ecot.py --config.data.root=/data/tfds --workdir=gs://...
     python train.py --config=configs/finetune_oxe.py:tiny --config.num_steps=50 --workdir=runs/quick
 
-Rerunning with the same --workdir resumes from its latest checkpoint. Multi-host: pass
+Rerunning with the same --workdir resumes from its newest intact checkpoint. Multi-host: pass
 --coordinator_address/--num_processes/--process_id (or JAX_COORDINATOR_ADDRESS etc.), or
 --distributed=auto on a TPU pod / SLURM.
+
+Exit codes (ecot_jax.cli): 0 done; 1 a bug or a NaN/Inf loss (the last good checkpoint is kept);
+2 a user error (bad config key or value, missing or damaged file: one `error:` paragraph, --debug
+or ECOT_DEBUG=1 for the traceback); 75 pre-empted by SIGTERM after saving: re-run to resume.
 """
 
 import os
@@ -17,7 +21,9 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # TensorFlow only reads RLDS
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from ecot_jax import cli
 from ecot_jax.training import distributed
+from ecot_jax.training.config_validation import check_override_keys
 
 config_flags.DEFINE_config_file("config", None, "configs/NAME.py[:VARIANT]", lock_config=True)
 flags.DEFINE_string("workdir", None, "Run directory: checkpoints, tokenizer, logs/ (resumed if present).")
@@ -35,15 +41,18 @@ def main(argv):
         logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint operation at INFO
     distributed.maybe_initialize(FLAGS.coordinator_address, FLAGS.num_processes, FLAGS.process_id,
                                  auto=FLAGS.distributed)
-    from ecot_jax.training.trainer import NonFiniteLossError, train  # after the distributed runtime
+    from ecot_jax.training.trainer import train  # after the distributed runtime
 
     config_name = FLAGS["config"].config_filename.split(":")[0]  # the variant is named by the error itself
-    try:
-        train(FLAGS.config, FLAGS.workdir, config_name=config_name)
-    except (NonFiniteLossError, FileNotFoundError) as error:  # the message says what to do
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(1)
+    result = train(FLAGS.config, FLAGS.workdir, config_name=config_name)
+    if result.stopped_by_signal:
+        raise cli.Preempted(f"pre-empted at step {result.step}; re-run to resume (the same command and --workdir)")
+
+
+def parse_flags(argv):
+    check_override_keys(argv)  # one clear error for an unknown --config.KEY, before absl's traceback
+    return app.parse_flags_with_usage(argv)
 
 
 if __name__ == "__main__":
-    app.run(main)
+    sys.exit(cli.run(cli.absl_main(main, flags_parser=parse_flags), prog="train.py"))

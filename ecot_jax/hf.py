@@ -17,8 +17,8 @@ import argparse
 import sys
 
 from ecot_jax.convert.exporter import export_hf_checkpoint
-from ecot_jax.convert.hf_config import HF_PORT_RMS_EPS, UnsupportedConfigError
-from ecot_jax.convert.importer import CheckpointKeyError, import_hf_checkpoint
+from ecot_jax.convert.hf_config import HF_PORT_RMS_EPS
+from ecot_jax.convert.importer import import_hf_checkpoint
 from ecot_jax.text.chains import LAYOUTS
 from ecot_jax.text.prompts import PROMPT_STYLES
 
@@ -52,23 +52,22 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Raises on bad input; run it through `ecot_jax.cli.run` for one `error:` line and exit code 2."""
     args = _parser().parse_args(argv)
-    try:
-        if args.command == "import":
-            cfg = import_hf_checkpoint(args.hf_dir, args.out, dtype=args.dtype, prompt_style=args.prompt_style,
-                                       chain_layout=args.chain_layout, rms_norm_eps=args.rms_norm_eps)
-            towers = ", ".join(f"{name} {t.width}x{t.depth}" for name, t in (("dino", cfg.dino), ("siglip", cfg.siglip)) if t)
-            print(f"imported {args.hf_dir} -> {args.out}: {towers}, llm {cfg.llm.width}x{cfg.llm.depth}, "
-                  f"vocab {cfg.llm.vocab_size}")
-        else:
-            export_hf_checkpoint(args.checkpoint, args.out, step=args.step, dtype=args.dtype,
-                                 fill_unused=args.fill_unused, max_shard_bytes=int(args.max_shard_gb * 2**30))
-            print(f"exported {args.checkpoint} -> {args.out}")
-    except (FileNotFoundError, FileExistsError, CheckpointKeyError, UnsupportedConfigError, ValueError, KeyError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
+    if args.command == "import":
+        cfg = import_hf_checkpoint(args.hf_dir, args.out, dtype=args.dtype, prompt_style=args.prompt_style,
+                                   chain_layout=args.chain_layout, rms_norm_eps=args.rms_norm_eps)
+        towers = ", ".join(f"{name} {t.width}x{t.depth}" for name, t in (("dino", cfg.dino), ("siglip", cfg.siglip)) if t)
+        print(f"imported {args.hf_dir} -> {args.out}: {towers}, llm {cfg.llm.width}x{cfg.llm.depth}, "
+              f"vocab {cfg.llm.vocab_size}")
+    else:
+        export_hf_checkpoint(args.checkpoint, args.out, step=args.step, dtype=args.dtype,
+                             fill_unused=args.fill_unused, max_shard_bytes=int(args.max_shard_gb * 2**30))
+        print(f"exported {args.checkpoint} -> {args.out}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ecot_jax import cli
+
+    sys.exit(cli.run(lambda argv: main(argv[1:]), prog="python -m ecot_jax.hf"))

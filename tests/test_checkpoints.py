@@ -12,7 +12,8 @@ import optax
 import pytest
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ecot_jax.checkpoints import Checkpointer, load_checkpoint
+from ecot_jax.checkpoints import (CheckpointIntegrityError, CheckpointIntegrityWarning, CheckpointMeta, CheckpointMetaError,
+                                  CheckpointMismatchError, Checkpointer, CheckpointSource, load_checkpoint)
 from ecot_jax.testing.hf_fixtures import tiny_tokenizer_dir
 
 
@@ -119,15 +120,110 @@ def test_errors_name_the_problem(tmp_path):
         load_checkpoint(tmp_path / "nope")
 
 
+def _meta(**changes):
+    from ecot_jax.models.configs import get_model_config
+
+    meta = CheckpointMeta(model=get_model_config("tiny"), prompt_style="pure", chain_layout="released",
+                          norm_stats={"bridge_orig": {"action": {"q01": [0.0]}}}, source=CheckpointSource.training("test"))
+    return meta.replace(**changes)
+
+
 def test_load_checkpoint_and_read_meta(tmp_path):
     with Checkpointer(tmp_path) as ckpt:
-        ckpt.save(0, _params(0), {"v": 0})
-        ckpt.save(9, _params(9), {"v": 9})
-        assert ckpt.read_meta(0)["v"] == 0
+        ckpt.save(0, _params(0), _meta(prompt_style="vicuna"))
+        ckpt.save(9, _params(9), _meta(normalization="normal"))
+        assert ckpt.read_meta(0)["prompt_style"] == "vicuna"
+        assert ckpt.checkpoint_meta(0).prompt_style == "vicuna"
     params, meta = load_checkpoint(tmp_path)
-    assert meta["v"] == 9 and meta["step"] == 9
+    assert meta == _meta(normalization="normal", step=9)
     _assert_tree_equal(params, _params(9))
-    assert load_checkpoint(tmp_path, step=0)[1]["v"] == 0
+    assert load_checkpoint(tmp_path, step=0)[1].prompt_style == "vicuna"
+
+
+def test_meta_of_the_old_untyped_dicts_still_loads(tmp_path):
+    """Version-1 meta: no normalization, `source` a string (training runs) or a dict (imports)."""
+    old_training = {k: v for k, v in _meta().to_dict().items() if k not in ("normalization", "meta_version")}
+    old_training.update(source="train.py finetune_oxe (random init (seed 42))",
+                        config={"data": {"normalization": "normal"}})
+    old_import = dict(old_training, config=None, source={"format": "openvla-hf", "path": "/hf/openvla-7b",
+                                                         "config_json": {"a": 1}, "dtype": "bfloat16", "dtype_overrides": {}})
+    with Checkpointer(tmp_path) as ckpt:
+        ckpt.save(1, _params(), old_training)
+        ckpt.save(2, _params(), old_import)
+        training, imported = ckpt.checkpoint_meta(1), ckpt.checkpoint_meta(2)
+    assert training.source.kind == "training" and training.source.description.startswith("train.py finetune_oxe")
+    assert training.normalization == "normal" and training.step == 1 and training.has_reasoning
+    assert imported.source.is_import and imported.source.config_json == {"a": 1} and imported.source.dtype == "bfloat16"
+    assert imported.normalization == "bounds_q99"
+    with pytest.raises(CheckpointMetaError, match=r"meta has no \['prompt_style'\]"):
+        CheckpointMeta.from_dict({"model": _meta().model.to_dict(), "chain_layout": "none"}, where="somewhere")
+
+
+def _largest_file(step_dir):
+    """The biggest array data file of a step's params (orbax OCDBT layout)."""
+    return max((p for p in (step_dir / "params").rglob("ocdbt.process_*/d/*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+def _big_params(seed):
+    return dict(_params(seed), big=np.random.default_rng(seed).normal(size=(64, 32)).astype(np.float32))
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip"])
+def test_damaged_latest_step_falls_back_to_the_newest_intact_step(tmp_path, damage):
+    with Checkpointer(tmp_path) as ckpt:
+        for step in (1, 2, 3):
+            ckpt.save(step, _big_params(step), _meta())
+    victim = _largest_file(tmp_path / "3")
+    data = bytearray(victim.read_bytes())
+    if damage == "truncate":
+        victim.write_bytes(bytes(data[: len(data) // 2]))
+    else:
+        for i in range(len(data) // 2, len(data) // 2 + 8):
+            data[i] ^= 0xFF
+        victim.write_bytes(bytes(data))
+    with pytest.warns(CheckpointIntegrityWarning, match=r"3.*falling back to step 2"):
+        params, meta = load_checkpoint(tmp_path)
+    assert meta.step == 2
+    _assert_tree_equal(params, _big_params(2))
+    with Checkpointer(tmp_path) as ckpt:
+        with pytest.raises(CheckpointIntegrityError, match=str(tmp_path / "3")):
+            ckpt.restore(3)  # a step asked for by number never falls back
+        assert ckpt.quarantine([3]).name == "corrupt"
+        assert ckpt.all_steps() == [1, 2]
+        ckpt.save(3, _big_params(3), _meta())  # the step number can be written again
+        assert ckpt.restore()[0] == 3
+
+
+def test_no_intact_step_is_one_error_naming_the_directory(tmp_path):
+    with Checkpointer(tmp_path) as ckpt:
+        for step in (1, 2):
+            ckpt.save(step, _big_params(step), _meta())
+    for step in (1, 2):
+        _largest_file(tmp_path / str(step)).write_bytes(b"")
+    with pytest.warns(CheckpointIntegrityWarning):
+        with pytest.raises(CheckpointIntegrityError, match=f"no intact checkpoint step in {tmp_path}") as error:
+            load_checkpoint(tmp_path)
+    assert "step" in str(error.value) and str(tmp_path / "1") in str(error.value)
+
+
+def test_restoring_into_another_model_is_one_clear_error(tmp_path):
+    with Checkpointer(tmp_path) as ckpt:
+        ckpt.save(0, _params(), _meta())
+        target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), _params())
+        target["dense"]["kernel"] = jax.ShapeDtypeStruct((16, 4), np.float32)
+        with pytest.raises(CheckpointMismatchError, match=r"dense/kernel: the model has shape \[16, 4\], the checkpoint \[8, 4\]"):
+            ckpt.restore(params_target=target)
+
+
+def test_sharded_checksums_equal_host_checksums():
+    from ecot_jax.checkpoints.integrity import tree_checksums
+
+    mesh = Mesh(np.array(jax.devices()[:8]).reshape(2, 4), ("data", "fsdp"))
+    host = _params()
+    sharded = {"dense": {"kernel": jax.device_put(host["dense"]["kernel"], NamedSharding(mesh, PartitionSpec("fsdp", "data"))),
+                         "bias": jnp.asarray(host["dense"]["bias"])},
+               "embed": jax.device_put(host["embed"], NamedSharding(mesh, PartitionSpec(None, "fsdp")))}
+    assert tree_checksums(sharded) == tree_checksums(host)
 
 
 def test_tokenizer_from_directory_and_object(tmp_path):

@@ -21,9 +21,8 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from ecot_jax.checkpoints import Checkpointer
+from ecot_jax.checkpoints import Checkpointer, CheckpointMeta
 from ecot_jax.convert.hf_config import hf_config_from_vla, tower_prefixes, vla_config_from_hf
-from ecot_jax.convert.importer import SOURCE_FORMAT
 from ecot_jax.convert.keymap import is_unused_tower_tensor, tensor_specs, to_torch_layout
 from ecot_jax.convert.safetensors_io import write_sharded
 from ecot_jax.models.configs import VLAConfig
@@ -54,10 +53,9 @@ def unused_tower_tensors(cfg: VLAConfig) -> dict[str, tuple[tuple[int, ...], str
     return out
 
 
-def _source_config(meta: dict, cfg: VLAConfig, shapes: dict) -> dict | None:
-    """The imported config.json when it still describes this model, else None."""
-    source = meta.get("source") or {}
-    config = source.get("config_json") if source.get("format") == SOURCE_FORMAT else None
+def _source_config(meta: CheckpointMeta, cfg: VLAConfig, shapes: dict) -> dict | None:
+    """The imported config.json when it still describes this model, else None (training runs)."""
+    config = meta.source.config_json if meta.source.is_import else None
     if config is None:
         return None
     try:
@@ -111,7 +109,9 @@ def export_hf_checkpoint(checkpoint: str | os.PathLike, out_dir: str | os.PathLi
     `dtype` (e.g. "bfloat16") overrides the stored dtypes; by default an imported checkpoint keeps
     its source dtypes and any other is written in bfloat16 like the released checkpoints.
     `fill_unused` writes zeros (ones for norm weights) for tower tensors the forward never uses
-    when the checkpoint has no extras (a model not imported from Hugging Face).
+    when an imported checkpoint has lost its extras; checkpoints that were never imported (training
+    runs from scratch) are filled without asking. A training run initialised from an import
+    carries that import's extras.npz (the trainer copies it), so its export is exact.
     """
     checkpoint, out_dir = Path(checkpoint), Path(out_dir)
     if not checkpoint.is_dir():
@@ -122,18 +122,19 @@ def export_hf_checkpoint(checkpoint: str | os.PathLike, out_dir: str | os.PathLi
         if ckpt.latest_step() is None:
             raise FileNotFoundError(f"{checkpoint}: no complete checkpoint step to export")
         step = ckpt.latest_step() if step is None else step
-        meta = ckpt.read_meta(step)
-        if "model" not in meta:
-            raise KeyError(f"{checkpoint}/{step}/meta has no `model` config; it was not written by ecot_jax")
+        meta = ckpt.checkpoint_meta(step)
         if not ckpt.tokenizer_dir.is_dir():
             raise FileNotFoundError(f"{checkpoint}: no tokenizer/ directory to export (save one with Checkpointer.save_tokenizer)")
-        cfg = VLAConfig.from_dict(meta["model"])
+        cfg = meta.model
         specs = tensor_specs(cfg)
-        source = meta.get("source") or {}
-        main_dtype = np.dtype(dtype or source.get("dtype") or "bfloat16")
-        overrides = {} if dtype else {k: np.dtype(v) for k, v in (source.get("dtype_overrides") or {}).items()}
+        # An import keeps its source dtypes; a training run is written in bfloat16 like the releases.
+        main_dtype = np.dtype(dtype or meta.source.dtype or "bfloat16")
+        overrides = {} if dtype else {k: np.dtype(v) for k, v in meta.source.dtype_overrides.items()}
         key_dtype = lambda key: overrides.get(key, main_dtype)  # noqa: E731
-        unused = _unused_tensors(cfg, ckpt.load_extras(), fill_unused, main_dtype, checkpoint)
+        # Only an import had real values for the tensors the forward never uses; any other
+        # checkpoint (a training run from scratch) never had them, so they are filled.
+        fill = fill_unused or not meta.source.is_import
+        unused = _unused_tensors(cfg, ckpt.load_extras(), fill, main_dtype, checkpoint)
 
         leaf_dtypes: dict[tuple[str, ...], np.dtype] = {}
         for key, spec in specs.items():
@@ -156,8 +157,8 @@ def export_hf_checkpoint(checkpoint: str | os.PathLike, out_dir: str | os.PathLi
 
         config = _source_config(meta, cfg, shapes)
         if config is None:
-            config = hf_config_from_vla(cfg, norm_stats=meta.get("norm_stats"), torch_dtype=main_dtype.name)
-        config["norm_stats"] = meta.get("norm_stats")
+            config = hf_config_from_vla(cfg, norm_stats=meta.norm_stats, torch_dtype=main_dtype.name)
+        config["norm_stats"] = meta.norm_stats
 
         out_dir.mkdir(parents=True, exist_ok=True)
         total = sum(int(np.prod(shape)) * np.dtype(d).itemsize for _, shape, d in entries)

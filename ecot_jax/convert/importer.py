@@ -6,8 +6,8 @@ a 7B checkpoint converts in bounded RAM at either param dtype. Example:
 
 >>> import_hf_checkpoint("openvla-7b", "ckpt/openvla-7b")        # writes ckpt/openvla-7b/0/...
 >>> params, meta = load_checkpoint("ckpt/openvla-7b")
->>> meta["prompt_style"], meta["model"]["llm"]["vocab_size"]
-('pure', 32064)
+>>> meta.prompt_style, meta.model.llm.vocab_size, meta.source.kind
+('pure', 32064, 'openvla-hf')
 """
 
 from __future__ import annotations
@@ -23,13 +23,12 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from ecot_jax.checkpoints import Checkpointer
+from ecot_jax.checkpoints import Checkpointer, CheckpointMeta, CheckpointSource
 from ecot_jax.convert.hf_config import default_prompt_style, vla_config_from_hf
 from ecot_jax.convert.keymap import TensorSpec, is_unused_tower_tensor, tensor_specs, to_flax_layout
 from ecot_jax.convert.safetensors_io import ShardedReader
 from ecot_jax.models.configs import VLAConfig
 
-SOURCE_FORMAT = "openvla-hf"
 _SHOW = 20  # keys listed in an error message
 
 
@@ -139,15 +138,9 @@ def import_hf_checkpoint(hf_dir: str | os.PathLike, out_dir: str | os.PathLike, 
             leaf.flush()
             _set_path(params, path, np.asarray(leaf))  # still disk-backed: orbax reads it in chunks
         main_dtype, overrides = _dtype_summary(reader, keys)
-        meta = {
-            "model": cfg.to_dict(),
-            "prompt_style": prompt_style or default_prompt_style(config),
-            "chain_layout": chain_layout,
-            "norm_stats": config.get("norm_stats"),
-            "config": None,
-            "source": {"format": SOURCE_FORMAT, "path": str(hf_dir.absolute()), "config_json": config,
-                       "dtype": main_dtype, "dtype_overrides": overrides},
-        }
+        meta = CheckpointMeta(model=cfg, prompt_style=prompt_style or default_prompt_style(config),
+                              chain_layout=chain_layout, norm_stats=config.get("norm_stats"),
+                              source=CheckpointSource.imported(str(hf_dir.absolute()), config, main_dtype, overrides))
         with Checkpointer(out_dir) as ckpt:
             ckpt.save(0, params, meta, force=True, copy_host_arrays=False)
             ckpt.wait()

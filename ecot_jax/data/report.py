@@ -92,5 +92,15 @@ def main(argv) -> None:
 
 
 if __name__ == "__main__":
+    import sys
+
+    from ecot_jax import cli
+    from ecot_jax.training.config_validation import check_override_keys
+
     flags.mark_flag_as_required("config")
-    app.run(main)
+
+    def _parse(argv):
+        check_override_keys(argv)
+        return app.parse_flags_with_usage(argv)
+
+    sys.exit(cli.run(cli.absl_main(main, flags_parser=_parse), prog="python -m ecot_jax.data.report"))

@@ -54,7 +54,7 @@ def _resolve_data_root(data_root: str, progress: bool) -> str:
 def evaluate(settings: EvalSettings) -> dict:
     generator, meta = load_generator(settings.checkpoint, step=settings.step, max_new_tokens=settings.max_new_tokens,
                                      dtype=settings.dtype)
-    norm_stats = meta.get("norm_stats") or {}
+    norm_stats = meta.norm_stats or {}
     key = settings.unnorm_key or (settings.dataset if settings.dataset in norm_stats else None)
     unnorm_key, stats = select_norm_stats(norm_stats, key, f"checkpoint {settings.checkpoint}")
     data_root = _resolve_data_root(settings.data_root, settings.progress)
@@ -63,14 +63,14 @@ def evaluate(settings: EvalSettings) -> dict:
 
     from ecot_jax.data.normalization import unnormalize_actions
 
-    layout = meta["chain_layout"]
+    layout = meta.chain_layout
     episodes = list(held_out_episodes(data_root, stats, dataset=settings.dataset, num_episodes=settings.episodes,
                                       chain_layout=layout, image_size=generator.image_size))
     if not episodes:
         raise ValueError(f"no held-out episodes of {settings.dataset} under {data_root}")
     tokenizer = generator.tokenizer
     accumulator = EvalAccumulator(layout, encode=lambda text: tokenizer.encode(text, add_special_tokens=False),
-                                  unnormalize=lambda a: unnormalize_actions(a, stats))
+                                  unnormalize=lambda a: unnormalize_actions(a, stats, normalization=meta.normalization))
     runner = BatchRunner(generator, settings.batch_size)
     total = sum(len(e.frames) for e in episodes)
     bar = tqdm(total=total, unit="frame", desc="eval", disable=not settings.progress, dynamic_ncols=True)
@@ -105,7 +105,7 @@ def evaluate(settings: EvalSettings) -> dict:
     bar.close()
     accumulator.generation_s = runner.generation_s
     report = {
-        "checkpoint": str(settings.checkpoint), "source": meta.get("source"), "step": meta.get("step"),
+        "checkpoint": str(settings.checkpoint), "source": meta.source.description, "step": meta.step,
         "data_root": str(data_root), "dataset": settings.dataset, "unnorm_key": unnorm_key, "chain_layout": layout,
         "settings": dataclasses.asdict(settings), "metrics": accumulator.summary(), "per_episode": per_episode,
         "images": images, "wall_s": time.perf_counter() - started,

@@ -95,8 +95,8 @@ class ECoTPolicy:
         generator, meta = load_generator(directory, step=step, rule=rule, max_new_tokens=max_new_tokens,
                                          dtype=dtype, eos_in_action=eos_in_action)
         second = generator.second_instance() if isinstance(reuse, Async) else None
-        return cls(generator, meta.get("norm_stats"), reuse=reuse, unnorm_key=unnorm_key, async_generator=second,
-                   where=f"checkpoint {directory}")
+        return cls(generator, meta.norm_stats, reuse=reuse, unnorm_key=unnorm_key, normalization=meta.normalization,
+                   async_generator=second, where=f"checkpoint {directory}")
 
     def with_options(self, *, reuse: ReuseMode | None = None, unnorm_key: str | None = None) -> "ECoTPolicy":
         """A new policy (fresh episode state) on the same model and compiled programs."""
@@ -204,26 +204,20 @@ class ECoTPolicy:
 
 
 def load_generator(directory, *, step=None, rule: SamplingRule = Greedy(), max_new_tokens: int | None = None,
-                   dtype: str | None = None, eos_in_action: bool = False) -> tuple[ChainGenerator, dict[str, Any]]:
-    """A `ChainGenerator` (model, params on device, tokenizer, prompt style, layout) and the meta."""
-    from ecot_jax.checkpoints import TOKENIZER_DIRNAME, load_checkpoint
-    from ecot_jax.models.configs import VLAConfig
+                   dtype: str | None = None, eos_in_action: bool = False) -> tuple[ChainGenerator, "CheckpointMeta"]:
+    """A `ChainGenerator` (model, params on device, tokenizer, prompt style, layout) and the typed meta
+    of the newest intact step (or `step`)."""
+    from ecot_jax.checkpoints import TOKENIZER_DIRNAME, CheckpointMeta, load_checkpoint  # noqa: F401
     from ecot_jax.models.vla import VLA
     from ecot_jax.text.tokenizer import load_tokenizer
 
     params, meta = load_checkpoint(directory, step=step)
-    for key in ("model", "prompt_style", "chain_layout"):
-        if meta.get(key) is None:
-            raise ValueError(f"checkpoint {directory} meta has no {key!r} (keys: {sorted(meta)}); "
-                             "re-save it with ecot_jax.checkpoints or re-import it with python -m ecot_jax.hf")
-    config = VLAConfig.from_dict(meta["model"])
-    if dtype is not None:
-        config = config.replace(dtype=dtype)
+    config = meta.model if dtype is None else meta.model.replace(dtype=dtype)
     tokenizer = load_tokenizer(os.path.join(os.fspath(directory), TOKENIZER_DIRNAME))
     if max_new_tokens is None:
-        max_new_tokens = 8 if meta["chain_layout"] == "none" else 1024
+        max_new_tokens = meta.default_max_new_tokens
     params = jax.device_put(params)
     sampler = Sampler(VLA(config), params, max_new_tokens=max_new_tokens, rule=rule)
-    generator = ChainGenerator(sampler, tokenizer, prompt_style=meta["prompt_style"],
-                               chain_layout=meta["chain_layout"], eos_in_action=eos_in_action)
+    generator = ChainGenerator(sampler, tokenizer, prompt_style=meta.prompt_style,
+                               chain_layout=meta.chain_layout, eos_in_action=eos_in_action)
     return generator, meta

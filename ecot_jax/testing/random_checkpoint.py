@@ -70,10 +70,10 @@ def save_random_checkpoint(directory: str | os.PathLike, config: VLAConfig, toke
 def write_checkpoint(directory, config: VLAConfig, params, tokenizer_dir, norm_stats: dict, *, prompt_style: str,
                      chain_layout: str, source: str) -> Path:
     """Step 0 of a checkpoint directory with `params`, the tokenizer and the meta policies read."""
-    from ecot_jax.checkpoints import Checkpointer
+    from ecot_jax.checkpoints import Checkpointer, CheckpointMeta, CheckpointSource
 
-    meta = {"model": config.to_dict(), "prompt_style": prompt_style, "chain_layout": chain_layout,
-            "norm_stats": norm_stats, "config": None, "source": source}
+    meta = CheckpointMeta(model=config, prompt_style=prompt_style, chain_layout=chain_layout, norm_stats=norm_stats,
+                          source=CheckpointSource("other", source))
     with Checkpointer(directory) as ckpt:
         ckpt.save(0, params, meta, force=True)
         ckpt.wait()

@@ -60,6 +60,14 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.prompt_style = "pure"
     c.data.action_window = 1
     c.data.future_action_horizon = 0
+    # Action normalisation (ecot_jax.data.normalization): OpenVLA's "bounds_q99", "normal"
+    # (mean/std) or "none"; stored in each checkpoint so the policy un-normalises the same way.
+    c.data.normalization = "bounds_q99"
+    # Reasoning lookup key: "raw_step" (the RLDS index, right) or "reference" (the reference
+    # implementation's index after dropped frames, an off-by-one kept for comparison).
+    c.data.reasoning_join = "raw_step"
+    c.data.cache_dir = ""  # "" = DATA_ROOT/.ecot_cache (dataset statistics, reasoning cache)
+    c.data.ram_budget_gb = 8.0  # host RAM for in-memory caches of small datasets
 
     c.optimizer = ml_collections.ConfigDict()
     c.optimizer.learning_rate = 2e-5

@@ -16,12 +16,41 @@ from typing import Any
 import jax
 import tqdm
 
+from ecot_jax.fileio import atomic_path
+
 CONSOLE_KEYS = ("loss", "action_accuracy", "action_l1", "reasoning_accuracy", "examples_per_s", "mfu")
 
 
 def read_jsonl(path: str) -> list[dict[str, Any]]:
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def drop_records_after(path: str, step: int) -> int:
+    """Rewrites the JSONL log at `path` without its records past `step` (and any half-written last
+    line); returns how many were dropped. A resumed run logs those steps again, so the log keeps
+    one record per step."""
+    if not os.path.exists(path):
+        return 0
+    with open(path) as f:
+        lines = f.read().split("\n")
+    kept, dropped = [], 0
+    for line in lines:
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:  # the line a kill cut short
+            dropped += 1
+            continue
+        if int(record.get("step", 0)) > step:
+            dropped += 1
+        else:
+            kept.append(line)
+    if dropped:
+        with atomic_path(path) as tmp, open(tmp, "w") as f:
+            f.write("".join(line + "\n" for line in kept))
+    return dropped
 
 
 def _wandb(config, log_dir: str):

@@ -10,8 +10,16 @@ Owns the run's life cycle and its guarantees:
   checkpoint) with a seed made from (seed, step), in an uninterrupted run too; a resume at step k
   restarts at the last restart point and skips the batches since on the host, so it sees
   exactly the batches of the uninterrupted run and reaches the same params at the same step;
-- SIGTERM (pre-emption): finish the current step, save, exit cleanly;
-- a NaN/Inf loss stops the run with `NonFiniteLossError` before anything after it is saved.
+- SIGTERM (pre-emption): finish the current step, save, and return `stopped_by_signal` (train.py
+  then exits 75, "pre-empted at step N; re-run to resume");
+- a NaN/Inf loss stops the run with `NonFiniteLossError` before anything after it is saved;
+- integrity: a damaged latest step is skipped (warning) for the newest intact one, which it
+  resumes from; the damaged steps move to WORKDIR/corrupt/ (ecot_jax.checkpoints);
+- resume checks: the saved run's config against this one (`ecot_jax.training.resume`): refused
+  when the model, vocabulary or recorded meaning differ, a warning for anything else; metrics.jsonl
+  rows past the resumed step (logged after its last checkpoint by the run that was killed) are dropped;
+- config checks before anything starts (`config_validation`), and a stop when the token budget
+  drops every row of the first batch (a loud warning when it drops or truncates most of them).
 """
 
 from __future__ import annotations
@@ -19,7 +27,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import signal
+import sys
 import threading
 import time
 from typing import Any
@@ -30,12 +40,14 @@ import ml_collections
 import numpy as np
 from jax.experimental import multihost_utils
 
-from ecot_jax.checkpoints import Checkpointer, load_checkpoint
+from ecot_jax.checkpoints import CheckpointIntegrityError, CheckpointMeta, Checkpointer, CheckpointSource, load_checkpoint
+from ecot_jax.cli import UserError
+from ecot_jax.fileio import atomic_path
 from ecot_jax.models.configs import VLAConfig, get_model_config
 from ecot_jax.models.vla import VLA
 from ecot_jax.training import config_defaults, flops, mesh as mesh_lib, optimizer as optimizer_lib
-from ecot_jax.training import train_step as step_lib
-from ecot_jax.training.metric_logging import MetricLogger
+from ecot_jax.training import config_validation, resume as resume_lib, train_step as step_lib
+from ecot_jax.training.metric_logging import MetricLogger, drop_records_after
 from ecot_jax.training.metrics import MetricAccumulator, host_value
 
 TOWERS = ("dino", "siglip")
@@ -43,6 +55,15 @@ TOWERS = ("dino", "siglip")
 
 class NonFiniteLossError(RuntimeError):
     """The loss became NaN or Inf; the run stopped and kept its last good checkpoint."""
+
+    exit_code = 1  # printed as one paragraph by the error boundary, not as a traceback
+
+
+class TokenBudgetError(UserError, ValueError):
+    """`data.max_tokens` is too small for the data: every row was dropped."""
+
+# More than this share of rows dropped or truncated in the first batch gives a loud warning.
+TOKEN_BUDGET_WARN_FRACTION = 0.5
 
 
 @dataclasses.dataclass
@@ -80,8 +101,7 @@ def model_config(config: ml_collections.ConfigDict) -> VLAConfig:
     """The init checkpoint's model (if any) else the named size, with the run's dtypes and remat."""
     if config.init_checkpoint:
         with Checkpointer(config.init_checkpoint) as checkpoint:
-            meta = checkpoint.read_meta()
-        base = VLAConfig.from_dict(meta["model"])
+            base = checkpoint.checkpoint_meta().model
     else:
         base = get_model_config(config.model.size)
     return base.replace(dtype=config.model.dtype, param_dtype=config.model.param_dtype,
@@ -141,7 +161,63 @@ def train(config: ml_collections.ConfigDict, workdir: str, config_name: str = "t
         return _train(config, os.path.abspath(workdir), config_name, sigterm)
 
 
+def _saved_run_meta(checkpointer: Checkpointer) -> CheckpointMeta | None:
+    """The meta of the newest step whose meta is readable (a damaged step is skipped by restore too)."""
+    for step in reversed(checkpointer.all_steps()):
+        try:
+            return checkpointer.checkpoint_meta(step)
+        except CheckpointIntegrityError:
+            continue
+    return None
+
+
+def _check_resume(checkpointer: Checkpointer, config: ml_collections.ConfigDict, vla_config: VLAConfig,
+                  tokenizer) -> list[str]:
+    """Refuses (ResumeConfigError) or returns the allowed differences from the saved run."""
+    saved = _saved_run_meta(checkpointer)
+    if saved is None:
+        return []
+    saved_vocab = None
+    if checkpointer.tokenizer_dir.is_dir():
+        from ecot_jax.text.tokenizer import load_tokenizer
+        saved_vocab = load_tokenizer(checkpointer.tokenizer_dir).get_vocab()
+    return resume_lib.check_resume(str(checkpointer.directory), saved.step, saved.config,
+                                   json.loads(config.to_json_best_effort()), saved.model, vla_config,
+                                   saved_vocab, tokenizer.get_vocab())
+
+
+def _check_token_budget(counters, config: ml_collections.ConfigDict) -> None:
+    """After the first batch: every row dropped is an error; most dropped or cut a loud warning."""
+    rows = counters.robot_rows + counters.vlm_rows
+    if not rows:
+        return
+    max_tokens = config.data.max_tokens
+    if counters.dropped >= rows:
+        raise TokenBudgetError(
+            f"config.data.max_tokens={max_tokens} drops every row: all {rows} rows of the first batch(es) are longer "
+            "than that even without their reasoning chain, so the run would train on nothing. Raise "
+            "--config.data.max_tokens (the synthetic rows need about 180 tokens, ECoT rows up to ~400 with 256 "
+            "patch tokens not counted).")
+    cut = counters.dropped + counters.truncations + counters.vlm_truncations
+    if cut > TOKEN_BUDGET_WARN_FRACTION * rows:
+        print(f"WARNING: config.data.max_tokens={max_tokens} is too small for most rows: of the first {rows} rows "
+              f"{counters.dropped} were dropped (no loss), {counters.truncations} reasoning chains and "
+              f"{counters.vlm_truncations} vision-language conversations were truncated. Raise "
+              "--config.data.max_tokens unless this is intended.", file=sys.stderr, flush=True)
+
+
+def _copy_init_extras(config: ml_collections.ConfigDict, checkpointer: Checkpointer) -> None:
+    """An imported init checkpoint's unused HF tensors go with the run, so its export stays exact."""
+    if not config.init_checkpoint or checkpointer.extras_path.exists() or jax.process_index() != 0:
+        return
+    source = os.path.join(config.init_checkpoint, os.path.basename(checkpointer.extras_path))
+    if os.path.isfile(source):
+        with atomic_path(checkpointer.extras_path) as tmp:
+            shutil.copyfile(source, tmp)
+
+
 def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, sigterm: "_SignalFlag") -> TrainResult:
+    config_validation.validate_config(config)
     prepare_inputs(config, config_name)
     mesh = mesh_lib.mesh_from_config(config.mesh)
     vla_config = model_config(config)
@@ -162,10 +238,17 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
                                 keep_every=int(config.checkpoint.keep_every) or None,
                                 async_save=bool(config.checkpoint.async_save))
     resume_step = checkpointer.latest_step()
+    config_changes = []
     if resume_step is not None:
-        _, params, opt_state, _ = checkpointer.restore(
-            resume_step, params_target=_with_shardings(shape.params, shardings.params),
+        config_changes = _check_resume(checkpointer, config, vla_config, tokenizer)
+        resume_step, params, opt_state, _ = checkpointer.restore(  # the newest intact step
+            params_target=_with_shardings(shape.params, shardings.params),
             opt_state_target=_with_shardings(shape.opt_state, shardings.opt_state))
+        damaged = [s for s in checkpointer.all_steps() if s > resume_step]
+        if damaged:
+            where = checkpointer.quarantine(damaged)
+            print(f"WARNING: checkpoint steps {damaged} of {workdir} failed their integrity check; resuming from "
+                  f"step {resume_step} (the damaged steps were moved to {where})", file=sys.stderr, flush=True)
         state = step_lib.TrainState(step=jax.device_put(jnp.int32(resume_step), shardings.step),
                                     params=params, opt_state=opt_state)
         source = f"resumed from step {resume_step} of {workdir}"
@@ -180,6 +263,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
     start_step = resume_step or 0
     if jax.process_index() == 0 and not checkpointer.tokenizer_dir.exists():
         checkpointer.save_tokenizer(tokenizer)
+    _copy_init_extras(config, checkpointer)
 
     restart_every = int(config.data_restart_every) or int(config.checkpoint.every)
 
@@ -198,13 +282,23 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
                                        grad_accum_steps=int(config.optimizer.grad_accum_steps),
                                        num_datasets=len(loader.dataset_names), action_tokenizer=action_tokenizer,
                                        trainable=trainable)
-    meta = {"model": vla_config.to_dict(), "prompt_style": config.data.prompt_style,
-            "chain_layout": config.data.chain_layout, "norm_stats": _jsonable(loader.dataset_statistics),
-            "config": json.loads(config.to_json_best_effort()), "source": f"train.py {config.name} ({source})"}
+    meta = CheckpointMeta(model=vla_config, prompt_style=config.data.prompt_style, chain_layout=config.data.chain_layout,
+                          norm_stats=_jsonable(loader.dataset_statistics), normalization=config.data.normalization,
+                          config=json.loads(config.to_json_best_effort()),
+                          source=CheckpointSource.training(f"train.py {config.name} ({source})"))
 
     num_steps = int(config.num_steps)
-    logger = MetricLogger(config, os.path.join(workdir, "logs"), start_step=start_step, num_steps=num_steps)
+    log_dir = os.path.join(workdir, "logs")
+    if jax.process_index() == 0:
+        dropped_rows = drop_records_after(os.path.join(log_dir, "metrics.jsonl"), start_step)
+    logger = MetricLogger(config, log_dir, start_step=start_step, num_steps=num_steps)
     logger.message(f"{config.name}: {source}; mesh {dict(mesh.shape)}; {num_steps} steps; workdir {workdir}")
+    if jax.process_index() == 0 and dropped_rows:
+        logger.message(f"metrics.jsonl: dropped {dropped_rows} rows past step {start_step} (logged after the last "
+                       "checkpoint by the run that stopped; they are logged again)")
+    if config_changes:
+        logger.message(f"WARNING: resuming with a config that differs from the saved run's (the data stream and "
+                       f"results will differ from an uninterrupted run): {'; '.join(config_changes)}")
     peak, peak_source = flops.peak_tflops_per_device(float(config.logging.peak_tflops_per_device))
     total_peak = peak * (1 if jax.devices()[0].platform == "cpu" else jax.device_count())  # CPU: one shared pool
     accumulator, last_metrics = MetricAccumulator(), {}
@@ -216,7 +310,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
 
     def save(at_step: int) -> None:
         if last_saved[0] != at_step:
-            checkpointer.save(at_step, state.params, dict(meta), state.opt_state, force=True)
+            checkpointer.save(at_step, state.params, meta, state.opt_state, force=True)
             last_saved[0] = at_step
 
     try:
@@ -227,6 +321,8 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
                 stopped = True
                 break
             batch = next(batches)
+            if step == start_step:  # before the first step compiles
+                _check_token_budget(loader.counters, config)
             state, metrics = step_fn(state, batch)
             step += 1
             accumulator.add(metrics)
@@ -268,5 +364,8 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
         checkpointer.wait()
         checkpointer.close()
         logger.close()
-    logger.message(f"done at step {step}; MFU peak: {peak:.3g} TFLOP/s per device ({peak_source})")
+    if stopped:
+        logger.message(f"pre-empted at step {step}; re-run to resume")
+    else:
+        logger.message(f"done at step {step}; MFU peak: {peak:.3g} TFLOP/s per device ({peak_source})")
     return TrainResult(step=step, metrics=last_metrics, stopped_by_signal=stopped, workdir=workdir)

@@ -36,4 +36,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ecot_jax import cli
+
+    sys.exit(cli.run(lambda argv: main(argv[1:]), prog="python -m ecot_jax.data.synthetic"))

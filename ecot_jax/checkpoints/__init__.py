@@ -1,0 +1,17 @@
+"""Checkpoint directories: one layout for imported OpenVLA checkpoints, training runs and inference.
+
+- `checkpointer.py`: `Checkpointer` (orbax steps of params / opt_state / meta / checksums, the
+  tokenizer and extras side files) and `load_checkpoint(dir) -> (params, CheckpointMeta)`;
+- `meta.py`: `CheckpointMeta`, the typed record of what the model was trained with;
+- `integrity.py`: the checksums written with each step and verified on restore.
+"""
+
+from ecot_jax.checkpoints.checkpointer import (EXTRAS_FILENAME, TOKENIZER_DIRNAME, TOKENIZER_FILES,
+                                               CheckpointIntegrityWarning, CheckpointMismatchError, Checkpointer,
+                                               load_checkpoint)
+from ecot_jax.checkpoints.integrity import CheckpointIntegrityError
+from ecot_jax.checkpoints.meta import CheckpointMeta, CheckpointMetaError, CheckpointSource
+
+__all__ = ["Checkpointer", "load_checkpoint", "CheckpointMeta", "CheckpointSource", "CheckpointMetaError",
+           "CheckpointIntegrityError", "CheckpointIntegrityWarning", "CheckpointMismatchError",
+           "TOKENIZER_DIRNAME", "TOKENIZER_FILES", "EXTRAS_FILENAME"]

@@ -1,0 +1,164 @@
+"""Checks of a training config before a run starts: every value in range, every override key known.
+
+`validate_config(config)` raises one `ConfigError` listing every bad value (key, value, what is
+allowed); `check_override_keys(argv)` raises one for a `--config.KEY=...` that `base_config` does
+not declare, with the nearest declared keys. Both run before JAX compiles anything:
+
+>>> from ecot_jax.training.config_defaults import base_config
+>>> config = base_config()
+>>> config.checkpoint.every = 0
+>>> validate_config(config)
+Traceback (most recent call last):
+...
+ecot_jax.training.config_validation.ConfigError: bad config value:
+  config.checkpoint.every=0: must be an integer >= 1 (save every N steps)
+>>> near_keys("data.max_token", base_config())
+['data.max_tokens']
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib.util
+import os
+from typing import Any, Sequence
+
+import ml_collections
+
+from ecot_jax.cli import UserError
+
+
+class ConfigError(UserError, ValueError):
+    """A training config value or override key is invalid."""
+
+
+def flat_keys(config: ml_collections.ConfigDict, prefix: str = "") -> list[str]:
+    """Every dotted key of `config`, nested dicts included (`data`, `data.max_tokens`, ...)."""
+    keys = []
+    for key, value in config.items():
+        name = f"{prefix}{key}"
+        keys.append(name)
+        if isinstance(value, ml_collections.ConfigDict):
+            keys.extend(flat_keys(value, name + "."))
+    return keys
+
+
+def near_keys(key: str, config: ml_collections.ConfigDict, n: int = 3) -> list[str]:
+    return difflib.get_close_matches(key, flat_keys(config), n=n, cutoff=0.75)
+
+
+def _has_key(config: Any, dotted: str) -> bool:
+    node = config
+    for part in dotted.split("."):
+        if not isinstance(node, ml_collections.ConfigDict) or part not in node:
+            return False
+        node = node[part]
+    return True
+
+
+def _load_config_file(spec: str) -> ml_collections.ConfigDict | None:
+    path, _, variant = spec.partition(":")
+    if not os.path.isfile(path):
+        return None  # absl's own error names the missing file
+    module_spec = importlib.util.spec_from_file_location("_ecot_config_for_key_check", path)
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    return module.get_config(variant) if variant else module.get_config()
+
+
+def check_override_keys(argv: Sequence[str], flag: str = "config") -> None:
+    """Raises ConfigError for an override `--config.KEY[=V]` whose KEY the config does not declare."""
+    spec = None
+    for i, arg in enumerate(argv):
+        if arg.startswith(f"--{flag}="):
+            spec = arg.split("=", 1)[1]
+        elif arg == f"--{flag}" and i + 1 < len(argv):
+            spec = argv[i + 1]
+    overrides = [arg[len(f"--{flag}."):].split("=", 1)[0] for arg in argv if arg.startswith(f"--{flag}.")]
+    if spec is None or not overrides:
+        return
+    config = _load_config_file(spec)
+    if config is None:
+        return
+    for key in overrides:
+        if not _has_key(config, key):
+            near = near_keys(key, config)
+            hint = f"did you mean {', '.join(f'--{flag}.{k}' for k in near)}? " if near else ""
+            raise ConfigError(f"unknown config key --{flag}.{key} (config {spec}); {hint}every key is declared with "
+                              "its default in ecot_jax/training/config_defaults.py::base_config")
+
+
+def _problems(config: ml_collections.ConfigDict) -> list[str]:
+    from ecot_jax.checkpoints.meta import NORMALIZATIONS
+    from ecot_jax.models.configs import DTYPES, MODEL_SIZES, REMAT_POLICIES
+    from ecot_jax.text.chains import LAYOUTS
+    from ecot_jax.text.prompts import PROMPT_STYLES
+    from ecot_jax.training.optimizer import SCHEDULES
+
+    problems = []
+
+    def need(ok: bool, key: str, rule: str) -> None:
+        if not ok:
+            problems.append(f"config.{key}={_get(config, key)!r}: {rule}")
+
+    def integer(key: str, minimum: int, rule: str) -> None:
+        value = _get(config, key)
+        need(isinstance(value, int) and not isinstance(value, bool) and value >= minimum, key,
+             f"must be an integer >= {minimum} ({rule})")
+
+    def choice(key: str, allowed) -> None:
+        need(_get(config, key) in allowed, key, f"must be one of {sorted(allowed)}")
+
+    integer("num_steps", 1, "training steps")
+    integer("checkpoint.every", 1, "save every N steps")
+    integer("logging.every", 1, "log every N steps")
+    integer("checkpoint.max_to_keep", 0, "0 keeps every step")
+    integer("checkpoint.keep_every", 0, "0 = off")
+    integer("data_restart_every", 0, "0 = at every checkpoint")
+    integer("data.global_batch_size", 1, "examples per step over all hosts")
+    integer("data.max_tokens", 1, "tokens per row")
+    integer("optimizer.grad_accum_steps", 1, "micro-batches per step")
+    integer("optimizer.warmup_steps", 0, "linear warm-up steps")
+    integer("data.action_window", 1, "frames of action context")
+    integer("data.future_action_horizon", 0, "future actions predicted")
+    fraction = _get(config, "data.robot_fraction")
+    need(isinstance(fraction, (int, float)) and 0 < fraction <= 1, "data.robot_fraction",
+         "must be in (0, 1]: the robot share of every batch (0.75 = robot : vision-language 3:1; "
+         "a run with no robot rows trains no actions)")
+    if isinstance(fraction, (int, float)) and 0 < fraction < 1 and not _get(config, "data.vlm_json"):
+        problems.append(f"config.data.robot_fraction={fraction!r} < 1 asks for vision-language rows but "
+                        "config.data.vlm_json is empty: set it, or robot_fraction=1.0")
+    dropout = _get(config, "data.reasoning_dropout")
+    need(isinstance(dropout, (int, float)) and 0 <= dropout <= 1, "data.reasoning_dropout", "must be in [0, 1]")
+    lr = _get(config, "optimizer.learning_rate")
+    need(isinstance(lr, (int, float)) and lr >= 0, "optimizer.learning_rate", "must be >= 0")
+    choice("optimizer.schedule", SCHEDULES)
+    choice("data.chain_layout", LAYOUTS)
+    choice("data.prompt_style", PROMPT_STYLES)
+    choice("data.normalization", NORMALIZATIONS)
+    choice("data.reasoning_join", ("raw_step", "reference"))
+    choice("model.size", MODEL_SIZES)
+    choice("model.dtype", DTYPES)
+    choice("model.param_dtype", DTYPES)
+    choice("model.remat_policy", REMAT_POLICIES)
+    budget = _get(config, "data.ram_budget_gb")
+    need(isinstance(budget, (int, float)) and budget > 0, "data.ram_budget_gb", "must be > 0 (GB of host RAM for caches)")
+    batch, accum = _get(config, "data.global_batch_size"), _get(config, "optimizer.grad_accum_steps")
+    if isinstance(batch, int) and isinstance(accum, int) and accum >= 1 and batch % accum:
+        problems.append(f"config.data.global_batch_size={batch} does not divide into "
+                        f"config.optimizer.grad_accum_steps={accum} micro-batches")
+    return problems
+
+
+def _get(config: ml_collections.ConfigDict, dotted: str) -> Any:
+    node = config
+    for part in dotted.split("."):
+        node = node[part]
+    return node
+
+
+def validate_config(config: ml_collections.ConfigDict) -> None:
+    """Raises one ConfigError listing every out-of-range or unknown value of `config`."""
+    problems = _problems(config)
+    if problems:
+        raise ConfigError("bad config value" + ("s" if len(problems) > 1 else "") + ":\n  " + "\n  ".join(problems))
