@@ -72,14 +72,13 @@ def _bits(t: torch.Tensor) -> bytes:
 def test_import_infers_the_config_and_meta_without_flags(hf_bf16, imported):
     cfg, _, hf_dir = hf_bf16
     params, meta = load_checkpoint(imported)
-    model = meta["model"]
-    got = type(cfg).from_dict(model)
+    got = meta.model
     assert (got.dino, got.siglip, got.llm) == (cfg.dino, cfg.siglip, cfg.llm)  # GQA 4 heads / 2 kv from k_proj
     assert (got.pad_token_id, got.base_vocab_size, got.param_dtype) == (1024, 1024, "float32")
-    assert meta["prompt_style"] == "pure" and meta["chain_layout"] == "none" and meta["step"] == 0
+    assert meta.prompt_style == "pure" and meta.chain_layout == "none" and meta.step == 0
     source_config = json.loads((hf_dir / "config.json").read_text())
-    assert meta["norm_stats"] == source_config["norm_stats"]
-    assert meta["source"]["config_json"] == source_config and meta["source"]["dtype"] == "bfloat16"
+    assert meta.norm_stats == source_config["norm_stats"] and meta.normalization == "bounds_q99"
+    assert meta.source.is_import and meta.source.config_json == source_config and meta.source.dtype == "bfloat16"
     assert (imported / "tokenizer" / "tokenizer.json").read_bytes() == (hf_dir / "tokenizer.json").read_bytes()
 
 
@@ -129,8 +128,8 @@ def test_import_export_import_is_bit_exact(hf_bf16, imported, tmp_path):
         assert a.dtype == b.dtype and np.asarray(a).tobytes() == np.asarray(b).tobytes()
     e1, e2 = Checkpointer(imported).load_extras(), Checkpointer(tmp_path / "ck2").load_extras()
     assert all(e1[k].tobytes() == e2[k].tobytes() and e1[k].dtype == e2[k].dtype for k in e1) and e1.keys() == e2.keys()
-    m1["source"].pop("path"), m2["source"].pop("path")
-    assert m1 == m2
+    assert m1.replace(source=None) == m2.replace(source=None)
+    assert m1.source.config_json == m2.source.config_json and m1.source.dtype == m2.source.dtype
 
 
 def test_bfloat16_params_and_fp32_checkpoints(tmp_path):
@@ -303,10 +302,12 @@ def test_cli_import_and_export(hf_copy, tmp_path, capsys):
     assert run.returncode == 0, run.stderr
     assert "llm 64x2" in run.stdout
     meta = load_checkpoint(tmp_path / "ck")[1]
-    assert (meta["prompt_style"], meta["chain_layout"]) == ("vicuna", "released")
+    assert (meta.prompt_style, meta.chain_layout) == ("vicuna", "released")
     assert main(["export", "--checkpoint", str(tmp_path / "ck"), "--out", str(tmp_path / "hf2")]) == 0
-    assert main(["export", "--checkpoint", str(tmp_path / "ck"), "--out", str(tmp_path / "hf2")]) == 1
-    assert "is not empty" in capsys.readouterr().err
+    run = subprocess.run([sys.executable, "-m", "ecot_jax.hf", "export", "--checkpoint", str(tmp_path / "ck"),
+                          "--out", str(tmp_path / "hf2")], capture_output=True, text=True, env=env, timeout=300)
+    assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr  # the error boundary (ecot_jax.cli)
+    assert "python -m ecot_jax.hf: error: --out" in run.stderr and "is not empty" in run.stderr
 
 
 def test_a_single_unindexed_model_safetensors_imports(hf_bf16, tmp_path):

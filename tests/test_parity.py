@@ -37,7 +37,7 @@ def world(tmp_path_factory):
     hf_dir = write_hf_checkpoint(root / "hf", cfg, tensors, dtype="float32", num_shards=2)
     import_hf_checkpoint(hf_dir, root / "ck", show_progress=False)
     params, meta = load_checkpoint(root / "ck")
-    cfg = VLAConfig.from_dict(meta["model"]).replace(dtype="float32")
+    cfg = meta.model.replace(dtype="float32")
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (2, 112, 112, 3), dtype=np.uint8)
     tokens = np.concatenate([np.ones((2, 1), np.int64), rng.integers(3, 1024, (2, 9))], axis=1)

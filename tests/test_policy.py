@@ -34,7 +34,7 @@ def test_step_reproduces_memorised_chain_and_unnormalises_with_unnorm_key(demo, 
     directory, examples = demo
     policy = make_policy()
     _, meta = load_checkpoint(directory)
-    stats = meta["norm_stats"]["bridge_orig"]["action"]
+    stats = meta.norm_stats["bridge_orig"]["action"]
     tokenizer = ActionTokenizer(base_vocab_size=1024)
     for example in examples:
         out = policy.step(example.image, example.instruction)

@@ -96,3 +96,100 @@ def test_schedules_and_frozen_mask():
     assert optimizer.trainable_mask(params, ("dino",)) == {"dino": {"w": False}, "llm": {"w": True}}
     with pytest.raises(ValueError, match="towers"):
         optimizer.trainable_mask(params, ("towers",))
+
+
+def test_config_values_are_checked_before_the_run_starts():
+    from ecot_jax.training.config_validation import ConfigError, validate_config
+
+    for name in CONFIGS:
+        for variant in ("", "tiny"):
+            validate_config(load(name, variant))
+    config = load("finetune_oxe", "tiny")
+    config.checkpoint.every, config.logging.every, config.num_steps = 0, 0, 0
+    config.data.robot_fraction = 1.5
+    with pytest.raises(ConfigError) as error:
+        validate_config(config)
+    message = str(error.value)
+    for line in ("config.checkpoint.every=0: must be an integer >= 1", "config.logging.every=0",
+                 "config.num_steps=0", "config.data.robot_fraction=1.5: must be in (0, 1]"):
+        assert line in message, message
+    config = load("bridge_ecot", "tiny")
+    config.data.robot_fraction = 0.5  # vision-language rows asked for, but no vlm_json
+    with pytest.raises(ConfigError, match="vlm_json is empty"):
+        validate_config(config)
+    config = load("bridge_ecot", "tiny")
+    config.data.normalization = "minmax"
+    with pytest.raises(ConfigError, match=r"config.data.normalization='minmax': must be one of \['bounds_q99', 'none', 'normal'\]"):
+        validate_config(config)
+
+
+def test_every_data_key_the_code_reads_is_declared():
+    config = config_defaults.base_config()
+    for key in ("normalization", "reasoning_join", "cache_dir", "ram_budget_gb"):
+        assert key in config.data, key
+    assert (config.data.normalization, config.data.reasoning_join) == ("bounds_q99", "raw_step")
+
+
+def test_unknown_override_key_names_the_nearest_declared_ones():
+    from ecot_jax.training.config_validation import ConfigError, check_override_keys
+
+    argv = ["train.py", "--config=configs/finetune_oxe.py:tiny", "--config.data.max_tokens=8", "--config.data.normalization=normal"]
+    cwd = os.getcwd()
+    os.chdir(ROOT)
+    try:
+        check_override_keys(argv)  # declared keys pass
+        with pytest.raises(ConfigError, match=r"unknown config key --config.data.max_token .*did you mean --config.data.max_tokens\?"):
+            check_override_keys(["train.py", "--config=configs/finetune_oxe.py:tiny", "--config.data.max_token=8"])
+    finally:
+        os.chdir(cwd)
+
+
+def test_resume_comparison_refuses_shape_changes_and_lists_the_others():
+    from ecot_jax.training.resume import ResumeConfigError, check_resume, compare_configs
+
+    saved = load("finetune_oxe", "tiny").to_dict()
+    new = load("finetune_oxe", "tiny")
+    new.seed, new.data.global_batch_size, new.optimizer.learning_rate = 7, 32, 3e-4
+    refused, changed = compare_configs(saved, new.to_dict())
+    assert refused == [] and changed == ["data.global_batch_size: 16 -> 32", "optimizer.learning_rate: 0.001 -> 0.0003",
+                                         "seed: 42 -> 7"]
+    new.data.chain_layout, new.optimizer.frozen = "naive", ("dino",)
+    refused, _ = compare_configs(saved, new.to_dict())
+    assert refused == ["data.chain_layout: released -> naive", "optimizer.frozen: [] -> ['dino']"]
+    tiny, small = get_model_config("tiny"), get_model_config("small")
+    with pytest.raises(ResumeConfigError, match=r"(?s)cannot continue.*model.llm.width: 64 -> .*new --workdir") as error:
+        check_resume("runs/x", 10, saved, saved, tiny, small, {"a": 0}, {"a": 0})
+    assert "strict" not in str(error.value)
+    with pytest.raises(ResumeConfigError, match="tokenizer vocabulary: 1 tokens -> 2 tokens"):
+        check_resume("runs/x", 10, saved, saved, tiny, tiny, {"a": 0}, {"a": 0, "b": 1})
+
+
+def test_metrics_rows_past_the_resumed_step_are_dropped(tmp_path):
+    from ecot_jax.training.metric_logging import drop_records_after, read_jsonl
+
+    path = tmp_path / "metrics.jsonl"
+    path.write_text("".join(f'{{"step": {s}, "loss": 1.0}}\n' for s in range(1, 7)) + '{"step": 7, "lo')
+    assert drop_records_after(str(path), 4) == 3
+    assert [r["step"] for r in read_jsonl(str(path))] == [1, 2, 3, 4]
+    assert drop_records_after(str(path), 4) == 0 and drop_records_after(str(tmp_path / "none.jsonl"), 0) == 0
+
+
+def test_token_budget_that_drops_every_row_is_an_error_and_most_rows_a_warning(capsys):
+    import jax.numpy as jnp
+
+
+    from ecot_jax.data.loader import LoaderCounters
+    from ecot_jax.training.trainer import TokenBudgetError, _check_token_budget
+
+    config = load("finetune_oxe", "tiny")
+    config.data.max_tokens = 8
+    supervised = {"loss_mask": jnp.ones((4, 8), bool)}
+    with pytest.raises(TokenBudgetError, match="max_tokens=8 is too small: every robot row is dropped"):
+        _check_token_budget(LoaderCounters(robot_rows=12, vlm_rows=4, dropped=12, vlm_truncations=4), supervised, config)
+    with pytest.raises(TokenBudgetError, match="no token of the first batch is supervised"):
+        _check_token_budget(LoaderCounters(robot_rows=12, dropped=3), {"loss_mask": jnp.zeros((4, 8), bool)}, config)
+    _check_token_budget(LoaderCounters(robot_rows=12, vlm_rows=4, dropped=5, truncations=4), supervised, config)
+    assert "WARNING: config.data.max_tokens=8 is too small for most rows: of the first 16 rows, 5 were dropped" in capsys.readouterr().err
+    _check_token_budget(LoaderCounters(robot_rows=12, vlm_rows=4, truncations=2), supervised, config)
+    assert capsys.readouterr().err == ""
+

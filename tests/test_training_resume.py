@@ -138,12 +138,18 @@ def test_kill_9_then_sigterm_then_resume_matches_the_uninterrupted_run(reference
     wait_for(lambda: complete_records(metrics_path) > logged_before, second)
     second.send_signal(signal.SIGTERM)
     output = second.communicate(timeout=240)[0]
-    assert second.returncode == 0, output[-3000:]
     assert f"resumed from step {killed_at}" in output
     with Checkpointer(workdir) as ckpt:
         stopped_at = ckpt.latest_step()
-    assert f"SIGTERM: saving step {stopped_at}" in output or stopped_at == NUM_STEPS
+    if f"SIGTERM: saving step {stopped_at}" in output:  # pre-empted: a distinct exit code and what to do
+        assert second.returncode == 75, output[-3000:]
+        assert f"pre-empted at step {stopped_at}; re-run to resume" in output and "done at step" not in output
+    else:  # the signal came after the last step
+        assert second.returncode == 0 and stopped_at == NUM_STEPS, output[-3000:]
     assert stopped_at > killed_at
+    # The killed run's rows past its checkpoint were dropped on resume: one row per step.
+    steps = [r["step"] for r in read_jsonl(metrics_path)]
+    assert steps == list(range(1, len(steps) + 1)) and steps[-1] >= stopped_at - 1
     # 3. The same params, the same step, as the run that was never interrupted.
     ours, _ = params_at(workdir, stopped_at)
     theirs, _ = params_at(reference, stopped_at)
@@ -187,3 +193,64 @@ def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(reference_run, com
     assert f"at step {NUM_STEPS + 1}" in output and f"last good checkpoint, step {NUM_STEPS}, is kept" in output
     with Checkpointer(workdir) as ckpt:
         assert ckpt.all_steps() == [NUM_STEPS]
+
+
+def _copy_run(reference, tmp_path):
+    import shutil
+
+    workdir = tmp_path / "copy"
+    shutil.copytree(reference, workdir)
+    return str(workdir)
+
+
+def test_training_run_checkpoint_exports_to_hugging_face(reference_run, tmp_path):
+    """`python -m ecot_jax.hf export` on the README main job's checkpoint (its source is a training
+    run, with no extras): the exported files import back to the trained params (in bfloat16)."""
+    from ecot_jax.checkpoints import load_checkpoint
+    from ecot_jax.convert.importer import import_hf_checkpoint
+    from ecot_jax.hf import main
+
+    reference, _ = reference_run
+    assert main(["export", "--checkpoint", reference, "--out", str(tmp_path / "hf")]) == 0
+    import_hf_checkpoint(tmp_path / "hf", tmp_path / "back", dtype="float32", chain_layout="released", show_progress=False)
+    trained, meta = load_checkpoint(reference)
+    back, back_meta = load_checkpoint(tmp_path / "back")
+    assert meta.source.kind == "training" and back_meta.norm_stats == meta.norm_stats
+    assert (back_meta.model.dino, back_meta.model.siglip, back_meta.model.llm) == (meta.model.dino, meta.model.siglip, meta.model.llm)
+    import ml_dtypes
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a).astype(ml_dtypes.bfloat16).astype(np.float32), b),
+                 trained, back)
+
+
+def test_damaged_latest_step_resumes_from_the_newest_intact_one(reference_run, compilation_cache, tmp_path):
+    """Step 10's params truncated: the run warns, moves it aside, resumes from step 9, and reaches the
+    uninterrupted run's step-10 params; metrics.jsonl keeps one row per step; an allowed config
+    difference (retention) is one warning line."""
+    reference, _ = reference_run
+    workdir = _copy_run(reference, tmp_path)
+    victim = max((p for p in (tmp_path / "copy" / str(NUM_STEPS) / "params").rglob("ocdbt.process_*/d/*")),
+                 key=lambda p: p.stat().st_size)
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    process = cli(workdir, compilation_cache, **{"checkpoint.every": 1, "checkpoint.max_to_keep": 20})
+    output = process.communicate(timeout=600)[0]
+    assert process.returncode == 0, output[-3000:]
+    assert f"falling back to step {NUM_STEPS - 1}" in output and f"resumed from step {NUM_STEPS - 1}" in output
+    assert "checkpoint.max_to_keep: 0 -> 20" in output  # warned, not refused
+    assert [p.name.split("-")[0] for p in (tmp_path / "copy" / "corrupt").iterdir()] == [str(NUM_STEPS)]
+    ours, _ = params_at(workdir, NUM_STEPS)
+    theirs, _ = params_at(reference, NUM_STEPS)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), ours, theirs)
+    steps = [r["step"] for r in read_jsonl(os.path.join(workdir, "logs", "metrics.jsonl"))]
+    assert steps == list(range(1, NUM_STEPS + 1))
+
+
+def test_resuming_with_another_model_is_refused_with_one_message(reference_run, compilation_cache, tmp_path):
+    reference, _ = reference_run
+    workdir = _copy_run(reference, tmp_path)
+    process = cli(workdir, compilation_cache, **{"model.size": "small"})
+    output = process.communicate(timeout=300)[0]
+    assert process.returncode == 2, output[-3000:]
+    assert "cannot continue" in output and "model.size: tiny -> small" in output and "model.llm.width: 64 ->" in output
+    assert "Traceback" not in output and "strict" not in output
+    with Checkpointer(workdir) as ckpt:
+        assert ckpt.all_steps() == list(range(1, NUM_STEPS + 1))  # nothing touched

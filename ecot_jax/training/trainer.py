@@ -186,23 +186,27 @@ def _check_resume(checkpointer: Checkpointer, config: ml_collections.ConfigDict,
                                    saved_vocab, tokenizer.get_vocab())
 
 
-def _check_token_budget(counters, config: ml_collections.ConfigDict) -> None:
-    """After the first batch: every row dropped is an error; most dropped or cut a loud warning."""
+def _check_token_budget(counters, batch: dict, config: ml_collections.ConfigDict) -> None:
+    """After the first batch: no robot row left or no supervised token at all is an error; most rows
+    dropped or cut is a loud warning (counts from the loader, prefetched batches included)."""
+    counters = dataclasses.replace(counters)  # one consistent snapshot: the prefetch thread moves on
     rows = counters.robot_rows + counters.vlm_rows
     if not rows:
         return
     max_tokens = config.data.max_tokens
-    if counters.dropped >= rows:
+    supervised = int(jnp.sum(batch["loss_mask"][:, 1:]))  # a global reduction: fine multi-host
+    counts = (f"of the first {rows} rows, {counters.dropped} were dropped as too long even without a chain, "
+              f"{counters.truncations} reasoning chains and {counters.vlm_truncations} vision-language conversations "
+              "were truncated")
+    if supervised == 0 or (counters.robot_rows and counters.dropped >= counters.robot_rows):
+        what = "no token of the first batch is supervised" if supervised == 0 else "every robot row is dropped"
         raise TokenBudgetError(
-            f"config.data.max_tokens={max_tokens} drops every row: all {rows} rows of the first batch(es) are longer "
-            "than that even without their reasoning chain, so the run would train on nothing. Raise "
-            "--config.data.max_tokens (the synthetic rows need about 180 tokens, ECoT rows up to ~400 with 256 "
-            "patch tokens not counted).")
+            f"config.data.max_tokens={max_tokens} is too small: {what} ({counts}), so the run would train "
+            f"{'on nothing' if supervised == 0 else 'no actions'}. Raise --config.data.max_tokens (the synthetic "
+            "rows need about 180 tokens).")
     cut = counters.dropped + counters.truncations + counters.vlm_truncations
     if cut > TOKEN_BUDGET_WARN_FRACTION * rows:
-        print(f"WARNING: config.data.max_tokens={max_tokens} is too small for most rows: of the first {rows} rows "
-              f"{counters.dropped} were dropped (no loss), {counters.truncations} reasoning chains and "
-              f"{counters.vlm_truncations} vision-language conversations were truncated. Raise "
+        print(f"WARNING: config.data.max_tokens={max_tokens} is too small for most rows: {counts}. Raise "
               "--config.data.max_tokens unless this is intended.", file=sys.stderr, flush=True)
 
 
@@ -322,7 +326,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
                 break
             batch = next(batches)
             if step == start_step:  # before the first step compiles
-                _check_token_budget(loader.counters, config)
+                _check_token_budget(loader.counters, batch, config)
             state, metrics = step_fn(state, batch)
             step += 1
             accumulator.add(metrics)
