@@ -91,10 +91,10 @@ def report(error: BaseException, prog: str, stream=None) -> int:
     """Prints the `error:` paragraph of a user error; returns its exit code."""
     stream = sys.stderr if stream is None else stream
     code = int(getattr(type(error), "exit_code", EXIT_USER_ERROR))
-    label = "error" if code != EXIT_PREEMPTED else "pre-empted"
+    label = "" if code == EXIT_PREEMPTED else "error: "  # a pre-emption is not an error; its message says so
     body = message_of(error)
     lines = body.splitlines() or [body]
-    print(f"{prog}: {label}: {lines[0]}", file=stream)
+    print(f"{prog}: {label}{lines[0]}", file=stream)
     for line in lines[1:]:
         print(textwrap.indent(line, "  ") if not line.startswith(" ") else line, file=stream)
     if code == EXIT_USER_ERROR:

@@ -16,7 +16,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from ecot_jax.checkpoints import Checkpointer, load_checkpoint
+from ecot_jax.checkpoints import Checkpointer, CheckpointMeta, CheckpointSource, load_checkpoint
 from ecot_jax.convert.hf_config import UnsupportedConfigError
 from ecot_jax.convert.importer import CheckpointKeyError
 from ecot_jax.convert.keymap import param_shapes, tensor_specs
@@ -139,7 +139,7 @@ def test_bfloat16_params_and_fp32_checkpoints(tmp_path):
     import_hf_checkpoint(hf_dir, tmp_path / "bf", dtype="bfloat16", show_progress=False)
     params, meta = load_checkpoint(tmp_path / "bf")
     assert {x.dtype for x in jax.tree.leaves(params)} == {np.dtype(ml_dtypes.bfloat16)}
-    assert meta["model"]["param_dtype"] == "bfloat16"
+    assert meta.model.param_dtype == "bfloat16"
     import_hf_checkpoint(hf_dir, tmp_path / "f32", show_progress=False)
     out = export_hf_checkpoint(tmp_path / "f32", tmp_path / "hf2", show_progress=False)
     original, again = _file_tensors(hf_dir), _file_tensors(out)
@@ -174,20 +174,21 @@ def test_export_of_a_model_never_imported(tmp_path):
     abstract = jax.eval_shape(lambda: VLA(cfg).init(jax.random.key(0), tokens, images))["params"]
     params = jax.tree.map(lambda x: rng.normal(size=x.shape).astype(np.float32), abstract)  # "trained" weights
     with Checkpointer(tmp_path / "run") as ckpt:
-        ckpt.save(7, params, {"model": cfg.to_dict(), "norm_stats": {"d": {"action": {"q01": [0.0]}}}, "source": None})
+        meta = CheckpointMeta(model=cfg, prompt_style="pure", chain_layout="released",
+                              norm_stats={"d": {"action": {"q01": [0.0]}}}, source=CheckpointSource.training("train.py x"))
+        ckpt.save(7, params, meta)
         with pytest.raises(FileNotFoundError, match="no tokenizer"):
-            export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", fill_unused=True, show_progress=False)
+            export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", show_progress=False)
         ckpt.save_tokenizer(tiny_tokenizer_dir(tmp_path))
-    with pytest.raises(FileNotFoundError, match="--fill_unused"):
-        export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", show_progress=False)
-    out = export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", fill_unused=True, show_progress=False)
+    # Never imported, so the tower tensors the forward never uses never existed: filled without asking.
+    out = export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", show_progress=False)
     config = json.loads((out / "config.json").read_text())
     assert config["text_config"]["num_key_value_heads"] == 2 and config["torch_dtype"] == "bfloat16"
     assert config["norm_stats"] == {"d": {"action": {"q01": [0.0]}}}
     assert _file_tensors(out)["vision_backbone.fused_featurizer.attn_pool.kv.weight"].shape == (96, 48)
     import_hf_checkpoint(out, tmp_path / "ck", show_progress=False)
     again, meta = load_checkpoint(tmp_path / "ck")
-    assert type(cfg).from_dict(meta["model"]).llm == cfg.llm
+    assert meta.model.llm == cfg.llm
     # exported in bfloat16: the params come back rounded to bfloat16, exactly
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(again)):
         np.testing.assert_array_equal(a.astype(ml_dtypes.bfloat16).astype(np.float32), b)
@@ -319,3 +320,13 @@ def test_a_single_unindexed_model_safetensors_imports(hf_bf16, tmp_path):
     os.remove(hf_dir / "model.safetensors")
     with pytest.raises(FileNotFoundError, match="no model.safetensors.index.json or model.safetensors"):
         import_hf_checkpoint(hf_dir, tmp_path / "ck2", show_progress=False)
+
+
+def test_export_of_an_import_that_lost_its_extras_asks_for_fill_unused(imported, tmp_path):
+    import shutil
+
+    copy = tmp_path / "ck"
+    shutil.copytree(imported, copy)
+    os.remove(copy / "extras.npz")
+    with pytest.raises(FileNotFoundError, match="--fill_unused"):
+        export_hf_checkpoint(copy, tmp_path / "hf", show_progress=False)
