@@ -176,11 +176,16 @@ class Checkpointer:
         for name, target in targets.items():
             if target is not None and sums is not None:
                 targets[name], casts[name] = _stored_dtype_target(target, sums[name], f"{step_dir}/{name}")
-        items = {"params": ocp.args.StandardRestore(targets["params"]), "meta": ocp.args.JsonRestore()}
+        items = {"meta": ocp.args.JsonRestore()}
+        if params_target is not None:
+            items["params"] = ocp.args.StandardRestore(targets["params"])
         if has_opt_state and opt_state_target is not None:
             items["opt_state"] = ocp.args.StandardRestore(targets["opt_state"])
         with _unreadable_as_integrity_error(step_dir):
-            restored = self._manager.restore(step, args=ocp.args.Composite(**items))
+            restored = dict(self._manager.restore(step, args=ocp.args.Composite(**items)))
+            if params_target is None:  # host numpy arrays: readable on any device topology
+                restored["params"] = _read_numpy_tree(step_dir / "params")
+                items["params"] = None
         out = {}
         for name in ("params", "opt_state"):
             if name not in items:
@@ -401,6 +406,14 @@ _DTYPE_NAMES = {np.dtype(t).name for t in (np.float32, np.float16, np.float64, n
                                            np.uint8, np.uint16, np.uint32, np.uint64, np.bool_, *_ML_DTYPES)}
 
 
+def _read_numpy_tree(path: Path) -> Any:
+    """A saved pytree as numpy arrays in its saved dtypes, whatever devices wrote it."""
+    with ocp.PyTreeCheckpointer() as reader:
+        tree = reader.metadata(path).item_metadata.tree
+        restore_args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree)
+        return reader.restore(path, args=ocp.args.PyTreeRestore(item=tree, restore_args=restore_args))
+
+
 def _cast(tree: Any, dtypes: Any) -> Any:
     if dtypes is None:
         return tree
@@ -415,7 +428,7 @@ def _unreadable_as_integrity_error(step_dir: Path):
     except (CheckpointIntegrityError, CheckpointMismatchError):
         raise
     except Exception as error:  # tensorstore, zarr, JSON and orbax raise many types for a damaged file
-        first = str(error).strip().splitlines()[0][:300] if str(error).strip() else ""
+        first = str(error).strip().splitlines()[0].split(" See full TensorStore details")[0][:300] if str(error).strip() else ""
         raise CheckpointIntegrityError(f"{step_dir} could not be read ({type(error).__name__}: {first})") from error
 
 

@@ -301,8 +301,8 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
         logger.message(f"metrics.jsonl: dropped {dropped_rows} rows past step {start_step} (logged after the last "
                        "checkpoint by the run that stopped; they are logged again)")
     if config_changes:
-        logger.message(f"WARNING: resuming with a config that differs from the saved run's (the data stream and "
-                       f"results will differ from an uninterrupted run): {'; '.join(config_changes)}")
+        logger.message(f"WARNING: resuming with a config that differs from the saved run's (a change of seed, data "
+                       f"or optimizer makes results differ from an uninterrupted run): {'; '.join(config_changes)}")
     peak, peak_source = flops.peak_tflops_per_device(float(config.logging.peak_tflops_per_device))
     total_peak = peak * (1 if jax.devices()[0].platform == "cpu" else jax.device_count())  # CPU: one shared pool
     accumulator, last_metrics = MetricAccumulator(), {}
