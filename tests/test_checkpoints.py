@@ -301,3 +301,26 @@ def test_disk_backed_params_are_saved_without_copying_them_into_ram(tmp_path):
     with Checkpointer(tmp_path / "async", async_save=True) as ckpt:
         with pytest.raises(ValueError, match="synchronous"):
             ckpt.save(0, params, {}, copy_host_arrays=False)
+
+
+def test_policy_unnormalises_with_the_normalization_the_checkpoint_was_trained_with(tmp_path, tiny_tokenizer_dir):
+    """`--config.data.normalization=normal` reaches the policy through CheckpointMeta (before, a
+    policy always un-normalised with bounds_q99)."""
+    from ecot_jax.inference.policy import ECoTPolicy
+    from ecot_jax.testing.random_checkpoint import example_norm_stats, random_params, small_vla_config
+    from ecot_jax.text.tokenizer import load_tokenizer
+
+    config = small_vla_config()
+    stats = example_norm_stats()
+    meta = CheckpointMeta(model=config, prompt_style="pure", chain_layout="none", norm_stats=stats,
+                          normalization="normal", source=CheckpointSource.training("train.py test"))
+    with Checkpointer(tmp_path) as ckpt:
+        ckpt.save(0, random_params(config), meta)
+        ckpt.save_tokenizer(tiny_tokenizer_dir)
+    policy = ECoTPolicy.from_checkpoint(tmp_path)
+    assert policy.normalization == "normal"
+    action = stats["bridge_orig"]["action"]
+    expected = np.where(action["mask"], action["mean"], 0.0)  # unmasked dims pass through (0 stays 0)
+    np.testing.assert_allclose(policy.unnormalize(np.zeros(7, np.float32)), expected, atol=1e-6)
+    batcher = meta.token_batcher(load_tokenizer(tiny_tokenizer_dir))
+    assert batcher.action_tag is False and meta.default_max_new_tokens == 8
