@@ -223,7 +223,7 @@ def test_sharded_checksums_equal_host_checksums():
     sharded = {"dense": {"kernel": jax.device_put(host["dense"]["kernel"], NamedSharding(mesh, PartitionSpec("fsdp", "data"))),
                          "bias": jnp.asarray(host["dense"]["bias"])},
                "embed": jax.device_put(host["embed"], NamedSharding(mesh, PartitionSpec(None, "fsdp")))}
-    assert tree_checksums(sharded) == tree_checksums(host)
+    assert tree_checksums(sharded, on_device=True) == tree_checksums(host) == tree_checksums(sharded)
 
 
 def test_tokenizer_from_directory_and_object(tmp_path):

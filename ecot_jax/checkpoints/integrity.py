@@ -82,14 +82,28 @@ def _jax_checksums(leaves: list) -> list:
     return [_jax_checksum(x) for x in leaves]
 
 
-def tree_checksums(tree: Any) -> dict[str, dict]:
-    """`{leaf path: {"shape": [...], "dtype": name, "sum": int}}` of a pytree of arrays."""
+def _on_device(x: Any, on_device: bool | None) -> bool:
+    if not isinstance(x, jax.Array):
+        return False
+    if on_device is not None:
+        return on_device
+    # CPU arrays of one process are host memory already: numpy needs no compile. Accelerator or
+    # multi-host arrays are summed where they live.
+    return not (x.is_fully_addressable and all(d.platform == "cpu" for d in x.sharding.device_set))
+
+
+def tree_checksums(tree: Any, on_device: bool | None = None) -> dict[str, dict]:
+    """`{leaf path: {"shape": [...], "dtype": name, "sum": int}}` of a pytree of arrays.
+
+    `on_device` forces (True) or avoids (False) the jitted device reduction for `jax.Array`
+    leaves; by default it is used for accelerator and multi-host arrays. Both give the same sums.
+    """
     flat = jax.tree_util.tree_flatten_with_path(tree)[0]
     out: dict[str, dict] = {}
     # One jitted call per set of devices (jit needs its inputs on one device set).
     groups: dict[frozenset, list[tuple[str, jax.Array]]] = {}
     for p, x in flat:
-        if isinstance(x, jax.Array):
+        if _on_device(x, on_device):
             groups.setdefault(frozenset(d.id for d in x.sharding.device_set), []).append((path_name(p), x))
     sums: dict[str, int] = {}
     for leaves in groups.values():
