@@ -23,7 +23,7 @@ import sys
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # TensorFlow only reads RLDS here
 
-from absl import app, flags, logging
+from absl import flags, logging
 
 flags.DEFINE_string("checkpoint", None, "Checkpoint directory (a training run's or an imported one).")
 flags.DEFINE_string("data_root", "data/synthetic", "Synthetic world (generated if missing) or a TFDS directory.")
@@ -59,8 +59,8 @@ def _offline() -> int:
     from ecot_jax.eval.run import EvalSettings, evaluate
 
     if not FLAGS.checkpoint:
-        print("eval.py: --checkpoint=DIR is required (or --closed_loop --policy=expert)", file=sys.stderr)
-        return 1
+        from ecot_jax.cli import UserError
+        raise UserError("--checkpoint=DIR is required (or --closed_loop --policy=expert for the scripted expert)")
     settings = EvalSettings(checkpoint=FLAGS.checkpoint, data_root=FLAGS.data_root, out=FLAGS.out,
                             dataset=FLAGS.dataset, unnorm_key=FLAGS.unnorm_key, episodes=FLAGS.episodes or None,
                             batch_size=FLAGS.batch_size, max_new_tokens=FLAGS.max_new_tokens, dtype=FLAGS.dtype,
@@ -91,12 +91,11 @@ def main(argv):
     del argv
     if not FLAGS["verbosity"].present:
         logging.set_verbosity(logging.WARNING)
-    try:
-        return _closed_loop() if FLAGS.closed_loop else _offline()
-    except (ValueError, FileNotFoundError) as error:
-        print(f"eval.py: {error}", file=sys.stderr)
-        return 1
+    # user errors become one `error:` paragraph in ecot_jax.cli
+    return _closed_loop() if FLAGS.closed_loop else _offline()
 
 
 if __name__ == "__main__":
-    app.run(main)
+    from ecot_jax import cli
+
+    sys.exit(cli.run(cli.absl_main(main), prog="eval.py"))

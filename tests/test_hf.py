@@ -16,7 +16,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from ecot_jax.checkpoints import Checkpointer, load_checkpoint
+from ecot_jax.checkpoints import Checkpointer, CheckpointMeta, CheckpointSource, load_checkpoint
 from ecot_jax.convert.hf_config import UnsupportedConfigError
 from ecot_jax.convert.importer import CheckpointKeyError
 from ecot_jax.convert.keymap import param_shapes, tensor_specs
@@ -72,14 +72,13 @@ def _bits(t: torch.Tensor) -> bytes:
 def test_import_infers_the_config_and_meta_without_flags(hf_bf16, imported):
     cfg, _, hf_dir = hf_bf16
     params, meta = load_checkpoint(imported)
-    model = meta["model"]
-    got = type(cfg).from_dict(model)
+    got = meta.model
     assert (got.dino, got.siglip, got.llm) == (cfg.dino, cfg.siglip, cfg.llm)  # GQA 4 heads / 2 kv from k_proj
     assert (got.pad_token_id, got.base_vocab_size, got.param_dtype) == (1024, 1024, "float32")
-    assert meta["prompt_style"] == "pure" and meta["chain_layout"] == "none" and meta["step"] == 0
+    assert meta.prompt_style == "pure" and meta.chain_layout == "none" and meta.step == 0
     source_config = json.loads((hf_dir / "config.json").read_text())
-    assert meta["norm_stats"] == source_config["norm_stats"]
-    assert meta["source"]["config_json"] == source_config and meta["source"]["dtype"] == "bfloat16"
+    assert meta.norm_stats == source_config["norm_stats"] and meta.normalization == "bounds_q99"
+    assert meta.source.is_import and meta.source.config_json == source_config and meta.source.dtype == "bfloat16"
     assert (imported / "tokenizer" / "tokenizer.json").read_bytes() == (hf_dir / "tokenizer.json").read_bytes()
 
 
@@ -129,8 +128,8 @@ def test_import_export_import_is_bit_exact(hf_bf16, imported, tmp_path):
         assert a.dtype == b.dtype and np.asarray(a).tobytes() == np.asarray(b).tobytes()
     e1, e2 = Checkpointer(imported).load_extras(), Checkpointer(tmp_path / "ck2").load_extras()
     assert all(e1[k].tobytes() == e2[k].tobytes() and e1[k].dtype == e2[k].dtype for k in e1) and e1.keys() == e2.keys()
-    m1["source"].pop("path"), m2["source"].pop("path")
-    assert m1 == m2
+    assert m1.replace(source=None) == m2.replace(source=None)
+    assert m1.source.config_json == m2.source.config_json and m1.source.dtype == m2.source.dtype
 
 
 def test_bfloat16_params_and_fp32_checkpoints(tmp_path):
@@ -140,7 +139,7 @@ def test_bfloat16_params_and_fp32_checkpoints(tmp_path):
     import_hf_checkpoint(hf_dir, tmp_path / "bf", dtype="bfloat16", show_progress=False)
     params, meta = load_checkpoint(tmp_path / "bf")
     assert {x.dtype for x in jax.tree.leaves(params)} == {np.dtype(ml_dtypes.bfloat16)}
-    assert meta["model"]["param_dtype"] == "bfloat16"
+    assert meta.model.param_dtype == "bfloat16"
     import_hf_checkpoint(hf_dir, tmp_path / "f32", show_progress=False)
     out = export_hf_checkpoint(tmp_path / "f32", tmp_path / "hf2", show_progress=False)
     original, again = _file_tensors(hf_dir), _file_tensors(out)
@@ -175,20 +174,21 @@ def test_export_of_a_model_never_imported(tmp_path):
     abstract = jax.eval_shape(lambda: VLA(cfg).init(jax.random.key(0), tokens, images))["params"]
     params = jax.tree.map(lambda x: rng.normal(size=x.shape).astype(np.float32), abstract)  # "trained" weights
     with Checkpointer(tmp_path / "run") as ckpt:
-        ckpt.save(7, params, {"model": cfg.to_dict(), "norm_stats": {"d": {"action": {"q01": [0.0]}}}, "source": None})
+        meta = CheckpointMeta(model=cfg, prompt_style="pure", chain_layout="released",
+                              norm_stats={"d": {"action": {"q01": [0.0]}}}, source=CheckpointSource.training("train.py x"))
+        ckpt.save(7, params, meta)
         with pytest.raises(FileNotFoundError, match="no tokenizer"):
-            export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", fill_unused=True, show_progress=False)
+            export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", show_progress=False)
         ckpt.save_tokenizer(tiny_tokenizer_dir(tmp_path))
-    with pytest.raises(FileNotFoundError, match="--fill_unused"):
-        export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", show_progress=False)
-    out = export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", fill_unused=True, show_progress=False)
+    # Never imported, so the tower tensors the forward never uses never existed: filled without asking.
+    out = export_hf_checkpoint(tmp_path / "run", tmp_path / "hf", show_progress=False)
     config = json.loads((out / "config.json").read_text())
     assert config["text_config"]["num_key_value_heads"] == 2 and config["torch_dtype"] == "bfloat16"
     assert config["norm_stats"] == {"d": {"action": {"q01": [0.0]}}}
     assert _file_tensors(out)["vision_backbone.fused_featurizer.attn_pool.kv.weight"].shape == (96, 48)
     import_hf_checkpoint(out, tmp_path / "ck", show_progress=False)
     again, meta = load_checkpoint(tmp_path / "ck")
-    assert type(cfg).from_dict(meta["model"]).llm == cfg.llm
+    assert meta.model.llm == cfg.llm
     # exported in bfloat16: the params come back rounded to bfloat16, exactly
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(again)):
         np.testing.assert_array_equal(a.astype(ml_dtypes.bfloat16).astype(np.float32), b)
@@ -303,10 +303,12 @@ def test_cli_import_and_export(hf_copy, tmp_path, capsys):
     assert run.returncode == 0, run.stderr
     assert "llm 64x2" in run.stdout
     meta = load_checkpoint(tmp_path / "ck")[1]
-    assert (meta["prompt_style"], meta["chain_layout"]) == ("vicuna", "released")
+    assert (meta.prompt_style, meta.chain_layout) == ("vicuna", "released")
     assert main(["export", "--checkpoint", str(tmp_path / "ck"), "--out", str(tmp_path / "hf2")]) == 0
-    assert main(["export", "--checkpoint", str(tmp_path / "ck"), "--out", str(tmp_path / "hf2")]) == 1
-    assert "is not empty" in capsys.readouterr().err
+    run = subprocess.run([sys.executable, "-m", "ecot_jax.hf", "export", "--checkpoint", str(tmp_path / "ck"),
+                          "--out", str(tmp_path / "hf2")], capture_output=True, text=True, env=env, timeout=300)
+    assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr  # the error boundary (ecot_jax.cli)
+    assert "python -m ecot_jax.hf: error: --out" in run.stderr and "is not empty" in run.stderr
 
 
 def test_a_single_unindexed_model_safetensors_imports(hf_bf16, tmp_path):
@@ -318,3 +320,13 @@ def test_a_single_unindexed_model_safetensors_imports(hf_bf16, tmp_path):
     os.remove(hf_dir / "model.safetensors")
     with pytest.raises(FileNotFoundError, match="no model.safetensors.index.json or model.safetensors"):
         import_hf_checkpoint(hf_dir, tmp_path / "ck2", show_progress=False)
+
+
+def test_export_of_an_import_that_lost_its_extras_asks_for_fill_unused(imported, tmp_path):
+    import shutil
+
+    copy = tmp_path / "ck"
+    shutil.copytree(imported, copy)
+    os.remove(copy / "extras.npz")
+    with pytest.raises(FileNotFoundError, match="--fill_unused"):
+        export_hf_checkpoint(copy, tmp_path / "hf", show_progress=False)

@@ -268,7 +268,7 @@ def test_cli_user_errors_are_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
     assert main(["--checkpoint", str(tmp_path / "missing"), "--host", "0.0.0.0"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("warning: listening on 0.0.0.0: this server has no authentication")
-    assert "\nerror: checkpoint directory" in err and "Traceback" not in err
+    assert "server: error: checkpoint directory" in err and "Traceback" not in err
     monkeypatch.setenv("ECOT_SERVER_TOKEN", "from-env")
     assert build_parser().parse_args(["--checkpoint", "x"]).token == "from-env"
     assert main(["--checkpoint", str(tmp_path), "--max_batch", "0"]) == 2

@@ -118,10 +118,11 @@ def checkpoint_policy(directory: str, settings: ClosedLoopSettings):
     reuse = _reuse(settings)
     generator, meta = load_generator(directory, step=settings.step, max_new_tokens=settings.max_new_tokens,
                                      dtype=settings.dtype)
-    norm_stats = meta.get("norm_stats") or {}
+    norm_stats = meta.norm_stats or {}
     key = settings.unnorm_key or ("bridge_orig" if "bridge_orig" in norm_stats else None)
     select_norm_stats(norm_stats, key, f"checkpoint {directory}")  # the clear error before any episode
-    policy = ECoTPolicy(generator, norm_stats, reuse=reuse, unnorm_key=key, where=f"checkpoint {directory}")
+    policy = ECoTPolicy(generator, norm_stats, reuse=reuse, unnorm_key=key, normalization=meta.normalization,
+                        where=f"checkpoint {directory}")
     return LocalBatchPolicy(policy), meta
 
 
@@ -164,8 +165,8 @@ def _run_policy(label: str, source: str | None, settings: ClosedLoopSettings, wo
         local, meta = checkpoint_policy(source, settings)
         make_policy = lambda envs: local  # noqa: E731  (one model for every view)
         warm_up_s = _warm_up(local, world, specs, settings.batch)
-        described = {"policy": "checkpoint", "checkpoint": str(source), "chain_layout": meta.get("chain_layout"),
-                     "step": meta.get("step"), "unnorm_key": local.policy.unnorm_key, "reasoning": settings.reasoning,
+        described = {"policy": "checkpoint", "checkpoint": str(source), "chain_layout": meta.chain_layout,
+                     "step": meta.step, "unnorm_key": local.policy.unnorm_key, "reasoning": settings.reasoning,
                      "warm_up_s": warm_up_s}
     try:
         result = run_closed_loop(specs, world.make_env, make_policy, batch=settings.batch, max_steps=settings.max_steps,

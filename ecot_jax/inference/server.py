@@ -401,21 +401,16 @@ def serve(args: argparse.Namespace) -> int:
     return 0
 
 
+PROG = "python -m ecot_jax.inference.server"
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    return run_with_error_boundary(serve, args)
+    """The CLI inside the project's error boundary (`ecot_jax.cli`): a bad flag value or checkpoint
+    prints one `error:` paragraph and returns 2; `--debug` or `ECOT_DEBUG=1` shows the traceback."""
+    from ecot_jax import cli
 
-
-def run_with_error_boundary(function, args) -> int:
-    """A user error (bad flag value, bad checkpoint) prints one `error:` line and exits 2;
-    `--debug` or `ECOT_DEBUG=1` shows the traceback. (Local stand-in for `ecot_jax.cli`'s boundary.)"""
-    try:
-        return function(args)
-    except (ValueError, FileNotFoundError, OSError) as error:
-        if args.debug or os.environ.get("ECOT_DEBUG"):
-            raise
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    argv = sys.argv[1:] if argv is None else list(argv)
+    return cli.run(lambda args: serve(build_parser().parse_args(args[1:])), prog=PROG, argv=[PROG, *argv])
 
 
 if __name__ == "__main__":

@@ -10,8 +10,8 @@ On a synthetic world (`python -m ecot_jax.data.synthetic --out W`), the test bac
 `python -m ecot_jax.labeling merge A.json B.json ... --out MERGED.json` merges shard outputs.
 
 Errors a user can fix (unknown dataset, missing state keys, bad backend spec, missing package)
-print one `error:` line and exit with status 2. (A local error boundary: the project-wide one in
-`ecot_jax/cli.py` has not landed yet.)
+print one `error:` paragraph and exit with status 2 (the project's error boundary, `ecot_jax.cli`;
+`--debug` shows the traceback).
 """
 
 from __future__ import annotations
@@ -95,15 +95,19 @@ def _label(argv) -> int:
     return 0
 
 
+PROG = "python -m ecot_jax.labeling"
+
+
 def main(argv=None) -> int:
-    from ecot_jax.labeling.errors import LabelingError
+    from ecot_jax import cli
 
     argv = sys.argv[1:] if argv is None else list(argv)
-    try:
-        return _merge(argv[1:]) if argv[:1] == ["merge"] else _label(argv)
-    except (LabelingError, FileNotFoundError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+
+    def dispatch(args: list[str]) -> int:
+        args = args[1:]
+        return _merge(args[1:]) if args[:1] == ["merge"] else _label(args)
+
+    return cli.run(dispatch, prog=PROG, argv=[PROG, *argv])
 
 
 if __name__ == "__main__":

@@ -8,8 +8,10 @@ nothing) are recorded as failures in the episode's report instead and never stop
 
 from __future__ import annotations
 
+from ecot_jax.cli import UserError
 
-class LabelingError(Exception):
+
+class LabelingError(UserError):
     """Base class: a problem the user can fix; the message says what and how."""
 
 
