@@ -27,6 +27,7 @@ from ecot_jax.convert.importer import SOURCE_FORMAT
 from ecot_jax.convert.keymap import is_unused_tower_tensor, tensor_specs, to_torch_layout
 from ecot_jax.convert.safetensors_io import write_sharded
 from ecot_jax.models.configs import VLAConfig
+from ecot_jax.models.lora import merge_lora
 
 
 def unused_tower_tensors(cfg: VLAConfig) -> dict[str, tuple[tuple[int, ...], str]]:
@@ -56,7 +57,8 @@ def unused_tower_tensors(cfg: VLAConfig) -> dict[str, tuple[tuple[int, ...], str
 
 def _source_config(meta: dict, cfg: VLAConfig, shapes: dict) -> dict | None:
     """The imported config.json when it still describes this model, else None."""
-    source = meta.get("source") or {}
+    source = meta.get("source")
+    source = source if isinstance(source, dict) else {}  # training runs record a string
     config = source.get("config_json") if source.get("format") == SOURCE_FORMAT else None
     if config is None:
         return None
@@ -72,21 +74,34 @@ class _LeafReader:
     """Reads the stacked param leaves of one step one at a time (a 7B gate_proj stack is 2.9 GB in
     bfloat16), keeping only the most recent one."""
 
-    def __init__(self, ckpt: Checkpointer, step: int, dtypes: dict[tuple[str, ...], np.dtype]):
+    def __init__(self, ckpt: Checkpointer, step: int, dtypes: dict[tuple[str, ...], np.dtype], llm=None):
         self._ckpt, self._step, self._dtypes = ckpt, step, dtypes
         self._path: tuple[str, ...] | None = None
         self._leaf: np.ndarray | None = None
+        # LoRA checkpoints: adapted kernels are exported with their adapters folded in.
+        self._lora = llm if llm is not None and llm.lora_rank > 0 else None
+
+    def _read(self, path: tuple[str, ...], shape: tuple[int, ...], dtype) -> np.ndarray:
+        target = jax.ShapeDtypeStruct(shape, dtype)
+        for name in reversed(path):
+            target = {name: target}
+        leaf = self._ckpt.restore_params_subset(self._step, target)
+        for name in path:
+            leaf = leaf[name]
+        return np.asarray(leaf)
 
     def __call__(self, path: tuple[str, ...], shape: tuple[int, ...]) -> np.ndarray:
         if path != self._path:
             self._leaf = None  # free the previous stack before reading the next
-            target = jax.ShapeDtypeStruct(shape, self._dtypes[path])
-            for name in reversed(path):
-                target = {name: target}
-            leaf = self._ckpt.restore_params_subset(self._step, target)
-            for name in path:
-                leaf = leaf[name]
-            self._path, self._leaf = path, np.asarray(leaf)
+            leaf = self._read(path, shape, self._dtypes[path])
+            lora = self._lora
+            if lora is not None and path[:2] == ("llm", "layers") and path[-1] == "kernel" and path[-2] in lora.lora_targets:
+                depth, fan_in, fan_out = shape
+                a = self._read(path[:-1] + ("lora_a",), (depth, fan_in, lora.lora_rank), np.float32)
+                b = self._read(path[:-1] + ("lora_b",), (depth, lora.lora_rank, fan_out), np.float32)
+                node = merge_lora({"kernel": leaf, "lora_a": a, "lora_b": b}, lora.lora_alpha / lora.lora_rank)
+                leaf = node["kernel"]
+            self._path, self._leaf = path, leaf
         return self._leaf
 
 
@@ -129,7 +144,8 @@ def export_hf_checkpoint(checkpoint: str | os.PathLike, out_dir: str | os.PathLi
             raise FileNotFoundError(f"{checkpoint}: no tokenizer/ directory to export (save one with Checkpointer.save_tokenizer)")
         cfg = VLAConfig.from_dict(meta["model"])
         specs = tensor_specs(cfg)
-        source = meta.get("source") or {}
+        source = meta.get("source")
+        source = source if isinstance(source, dict) else {}  # training runs record a string
         main_dtype = np.dtype(dtype or source.get("dtype") or "bfloat16")
         overrides = {} if dtype else {k: np.dtype(v) for k, v in (source.get("dtype_overrides") or {}).items()}
         key_dtype = lambda key: overrides.get(key, main_dtype)  # noqa: E731
@@ -138,7 +154,8 @@ def export_hf_checkpoint(checkpoint: str | os.PathLike, out_dir: str | os.PathLi
         leaf_dtypes: dict[tuple[str, ...], np.dtype] = {}
         for key, spec in specs.items():
             leaf_dtypes[spec.path] = np.result_type(leaf_dtypes.get(spec.path, key_dtype(key)), key_dtype(key))
-        read_leaf = _LeafReader(ckpt, step, leaf_dtypes)
+        read_leaf = _LeafReader(ckpt, step, leaf_dtypes, llm=cfg.llm)
+        cfg = cfg.replace(llm=cfg.llm.without_lora())  # the exported model is the plain (merged) one
 
         def fetch(key: str) -> np.ndarray:
             if key in unused:

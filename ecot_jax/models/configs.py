@@ -103,9 +103,18 @@ class LlamaConfig:
     mlp_dim: int
     norm_eps: float = 1e-5
     rope_theta: float = 10000.0
+    # LoRA adapters (ecot_jax/models/lora.py); rank 0 = none. Targets name Llama linear layers.
+    lora_rank: int = 0
+    lora_alpha: float = 16.0
+    lora_dropout: float = 0.0
+    lora_targets: tuple[str, ...] = ()
 
     def __post_init__(self):
         _check(self.width % self.num_heads == 0, f"LlamaConfig: width {self.width} is not divisible by num_heads {self.num_heads}")
+        _check(self.lora_rank >= 0, f"LlamaConfig: lora_rank must be >= 0, got {self.lora_rank}")
+        _check(0.0 <= self.lora_dropout < 1.0, f"LlamaConfig: lora_dropout must be in [0, 1), got {self.lora_dropout}")
+        _check(self.lora_rank == 0 or bool(self.lora_targets),
+               f"LlamaConfig: lora_rank {self.lora_rank} needs lora_targets (e.g. the 7 linear layers)")
         _check(self.num_heads % self.num_kv_heads == 0,
                f"LlamaConfig: num_heads {self.num_heads} is not a multiple of num_kv_heads {self.num_kv_heads}")
         _check(self.head_dim % 2 == 0, f"LlamaConfig: head_dim {self.head_dim} must be even for rotary embeddings")
@@ -114,12 +123,17 @@ class LlamaConfig:
     def head_dim(self) -> int:
         return self.width // self.num_heads
 
+    def without_lora(self) -> "LlamaConfig":
+        return dataclasses.replace(self, lora_rank=0, lora_targets=())
+
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["lora_targets"] = list(self.lora_targets)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "LlamaConfig":
-        return _from_dict(cls, d)
+        return _from_dict(cls, d, tuple_fields=("lora_targets",))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 
 from ecot_jax.models.configs import LlamaConfig
 from ecot_jax.models.kv_cache import KVCache
+from ecot_jax.models.lora import linear
 from ecot_jax.models.stacking import resolve_dtype, stacked_layers
 
 
@@ -96,7 +97,7 @@ class LlamaAttention(nn.Module):
         heads, kv_heads, head_dim = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
 
         def dense(features, name):
-            return nn.Dense(features, use_bias=False, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
+            return linear(features, name, cfg, self.dtype, self.param_dtype)
 
         q = dense(heads * head_dim, "q_proj")(x).reshape(batch, length, heads, head_dim)
         k = dense(kv_heads * head_dim, "k_proj")(x).reshape(batch, length, kv_heads, head_dim)
@@ -138,7 +139,7 @@ class LlamaMlp(nn.Module):
     @nn.compact
     def __call__(self, x):
         def dense(features, name):
-            return nn.Dense(features, use_bias=False, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
+            return linear(features, name, self.cfg, self.dtype, self.param_dtype)
 
         gate = dense(self.cfg.mlp_dim, "gate_proj")(x)
         up = dense(self.cfg.mlp_dim, "up_proj")(x)

@@ -39,7 +39,7 @@ def stacked_layers(layer_cls: type[nn.Module], length: int, remat_policy: str, i
     return nn.scan(
         layer_cls,
         variable_axes={"params": 0},
-        split_rngs={"params": True},
+        split_rngs={"params": True, "dropout": True},  # dropout: LoRA adapters only
         in_axes=in_axes,
         length=length,
     )

@@ -36,6 +36,12 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.dtype = "bfloat16"  # compute dtype; master params stay float32
     c.model.param_dtype = "float32"
     c.model.remat_policy = "nothing_saveable"
+    # LoRA on the LLM's linear layers (ecot_jax/models/lora.py); rank 0 = full fine-tuning.
+    c.model.lora = ml_collections.ConfigDict()
+    c.model.lora.rank = 0
+    c.model.lora.alpha = 16.0
+    c.model.lora.dropout = 0.0
+    c.model.lora.targets = "all-linear"  # or a comma-separated subset of q_proj,k_proj,...,down_proj
     c.init_checkpoint = "data/checkpoints/openvla-7b"
     c.init_checkpoint_source = "the OpenVLA-7B Hugging Face checkpoint imported with `python -m ecot_jax.hf import`"
     # Tokenizer dir; "" = the `tokenizer/` folder of `init_checkpoint`.

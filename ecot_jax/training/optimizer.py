@@ -51,17 +51,21 @@ def decay_mask(params: Any) -> Any:
     return jax.tree.map(lambda p: p.ndim >= 2, params)
 
 
-def make_optimizer(optimizer_config, num_steps: int, params_shape: Any) -> tuple[optax.GradientTransformation, Callable]:
-    """(optax transform, schedule). `params_shape` (arrays or ShapeDtypeStructs) fixes the masks."""
+def make_optimizer(optimizer_config, num_steps: int, params_shape: Any,
+                   trainable: Any = None) -> tuple[optax.GradientTransformation, Callable]:
+    """(optax transform, schedule). `params_shape` (arrays or ShapeDtypeStructs) fixes the masks;
+    `trainable` (a bool tree, e.g. LoRA's adapter mask) overrides `optimizer.frozen`."""
     c = optimizer_config
     schedule = make_schedule(c.learning_rate, c.schedule, c.warmup_steps, num_steps)
     adamw = optax.adamw(schedule, b1=c.b1, b2=c.b2, eps=c.eps, weight_decay=c.weight_decay,
                         mask=decay_mask(params_shape))
     chain = [optax.clip_by_global_norm(c.clip_norm)] if c.clip_norm and c.clip_norm > 0 else []
     train = optax.chain(*chain, adamw)
-    frozen = tuple(c.frozen)
-    if not frozen:
-        return train, schedule
-    labels = jax.tree.map(lambda t: "train" if t else "frozen", trainable_mask(params_shape, frozen))
+    if trainable is None:
+        frozen = tuple(c.frozen)
+        if not frozen:
+            return train, schedule
+        trainable = trainable_mask(params_shape, frozen)
+    labels = jax.tree.map(lambda t: "train" if t else "frozen", trainable)
     # Frozen leaves get no optimizer state at all (set_to_zero keeps none), saving 2x their memory.
     return optax.multi_transform({"train": train, "frozen": optax.set_to_zero()}, labels), schedule

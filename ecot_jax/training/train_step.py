@@ -96,16 +96,18 @@ def _micro_batches(batch: dict, num: int) -> dict:
 
 def make_train_step(model: VLA, tx: optax.GradientTransformation, schedule: Callable, mesh: Mesh,
                     shardings: TrainState, *, grad_accum_steps: int, num_datasets: int, action_tokenizer,
-                    trainable: Any) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
-    """The jitted `(state, batch) -> (state, metrics)`; the input state is donated."""
+                    trainable: Any, dropout_rng: jax.Array | None = None) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
+    """The jitted `(state, batch) -> (state, metrics)`; the input state is donated. `dropout_rng`
+    (LoRA dropout) is folded with the step, so a resumed run draws the same masks."""
     batch_spec = batch_sharding(mesh)
     num_patches = model.config.num_patches
 
-    def micro_loss(params, micro, denominator):
+    def micro_loss(params, micro, denominator, rng):
         params = jax.tree.map(lambda p, t: p if t else jax.lax.stop_gradient(p), params, trainable)
         micro = {k: jax.lax.with_sharding_constraint(v, batch_spec) for k, v in micro.items()}
+        rngs = {} if rng is None else {"dropout": rng}
         logits = model.apply({"params": params}, micro["tokens"], micro["images"], micro["has_image"],
-                             micro["token_mask"], method=VLA.text_logits)
+                             micro["token_mask"], method=VLA.text_logits, rngs=rngs)
         logits = jax.lax.with_sharding_constraint(logits, batch_spec)
         targets = shifted_targets(logits, micro["tokens"], micro["loss_mask"])
         stats = metrics_lib.token_statistics(targets, micro["kinds"], micro["is_robot"], micro["dataset_id"],
@@ -117,17 +119,21 @@ def make_train_step(model: VLA, tx: optax.GradientTransformation, schedule: Call
     def step(state: TrainState, batch: dict):
         batch = {k: batch[k] for k in BATCH_KEYS}
         denominator = num_targets(batch["loss_mask"])
+        rng = None if dropout_rng is None else jax.random.fold_in(dropout_rng, state.step)
         if grad_accum_steps == 1:
-            grads, stats = grad_fn(state.params, batch, denominator)
+            grads, stats = grad_fn(state.params, batch, denominator, rng)
         else:
-            def body(carry, micro):
-                grads, stats = grad_fn(state.params, micro, denominator)
+            def body(carry, micro_and_index):
+                micro, index = micro_and_index
+                micro_rng = None if rng is None else jax.random.fold_in(rng, index)
+                grads, stats = grad_fn(state.params, micro, denominator, micro_rng)
                 return jax.tree.map(jnp.add, carry, (grads, stats)), None
 
             zero_grads = jax.tree.map(jnp.zeros_like, state.params)
-            first = jax.tree.map(lambda x: x[0], _micro_batches(batch, grad_accum_steps))
-            zero_stats = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda m: grad_fn(state.params, m, denominator)[1], first))
-            (grads, stats), _ = jax.lax.scan(body, (zero_grads, zero_stats), _micro_batches(batch, grad_accum_steps))
+            micros = _micro_batches(batch, grad_accum_steps)
+            first = jax.tree.map(lambda x: x[0], micros)
+            zero_stats = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda m: grad_fn(state.params, m, denominator, rng)[1], first))
+            (grads, stats), _ = jax.lax.scan(body, (zero_grads, zero_stats), (micros, jnp.arange(grad_accum_steps)))
         grads = jax.lax.with_sharding_constraint(grads, shardings.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)

@@ -31,6 +31,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 
 from ecot_jax.checkpoints import Checkpointer, load_checkpoint
+from ecot_jax.models import lora as lora_lib
 from ecot_jax.models.configs import VLAConfig, get_model_config
 from ecot_jax.models.vla import VLA
 from ecot_jax.training import config_defaults, flops, mesh as mesh_lib, optimizer as optimizer_lib
@@ -84,8 +85,11 @@ def model_config(config: ml_collections.ConfigDict) -> VLAConfig:
         base = VLAConfig.from_dict(meta["model"])
     else:
         base = get_model_config(config.model.size)
-    return base.replace(dtype=config.model.dtype, param_dtype=config.model.param_dtype,
+    base = base.replace(dtype=config.model.dtype, param_dtype=config.model.param_dtype,
                         remat_policy=config.model.remat_policy)
+    lora = config.model.lora
+    return lora_lib.with_lora(base, rank=int(lora.rank), alpha=float(lora.alpha), dropout=float(lora.dropout),
+                              targets=lora.targets)
 
 
 def _with_shardings(shapes: Any, shardings: Any) -> Any:
@@ -152,11 +156,15 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
     tokenizer, action_tokenizer = batcher.tokenizer, batcher.action_tokenizer
 
     params_shape = step_lib.params_shape(model)
-    tx, schedule = optimizer_lib.make_optimizer(config.optimizer, int(config.num_steps), params_shape)
+    frozen = tuple(config.optimizer.frozen)
+    use_lora = vla_config.llm.lora_rank > 0
+    # LoRA trains the adapters only: everything else is frozen and holds no optimizer state.
+    trainable = (lora_lib.adapter_mask(params_shape) if use_lora
+                 else optimizer_lib.trainable_mask(params_shape, frozen))
+    tx, schedule = optimizer_lib.make_optimizer(config.optimizer, int(config.num_steps), params_shape,
+                                                trainable=trainable if use_lora else None)
     shape = step_lib.state_shape(model, tx, params_shape)
     shardings = step_lib.state_shardings(shape, mesh, int(config.mesh.min_shard_elements))
-    frozen = tuple(config.optimizer.frozen)
-    trainable = optimizer_lib.trainable_mask(params_shape, frozen)
 
     checkpointer = Checkpointer(workdir, max_to_keep=int(config.checkpoint.max_to_keep) or None,
                                 keep_every=int(config.checkpoint.keep_every) or None,
@@ -170,8 +178,12 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
                                     params=params, opt_state=opt_state)
         source = f"resumed from step {resume_step} of {workdir}"
     elif config.init_checkpoint:
+        target = _with_shardings(shape.params, shardings.params)
         params, _ = load_checkpoint(config.init_checkpoint,
-                                    params_target=_with_shardings(shape.params, shardings.params))
+                                    params_target=lora_lib.without_adapters(target) if use_lora else target)
+        if use_lora:  # the base checkpoint has no adapters: start them fresh (B = 0: the base model exactly)
+            params = lora_lib.with_adapters(params, lora_lib.init_adapters(
+                target, jax.random.fold_in(jax.random.key(config.seed), 1), vla_config.llm.lora_rank))
         state = step_lib.init_state(model, tx, jax.random.key(config.seed), shardings, params=params)
         source = f"initialised from {config.init_checkpoint}"
     else:
@@ -197,7 +209,8 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
     step_fn = step_lib.make_train_step(model, tx, schedule, mesh, shardings,
                                        grad_accum_steps=int(config.optimizer.grad_accum_steps),
                                        num_datasets=len(loader.dataset_names), action_tokenizer=action_tokenizer,
-                                       trainable=trainable)
+                                       trainable=trainable,
+                                       dropout_rng=jax.random.key(config.seed) if vla_config.llm.lora_dropout else None)
     meta = {"model": vla_config.to_dict(), "prompt_style": config.data.prompt_style,
             "chain_layout": config.data.chain_layout, "norm_stats": _jsonable(loader.dataset_statistics),
             "config": json.loads(config.to_json_best_effort()), "source": f"train.py {config.name} ({source})"}
