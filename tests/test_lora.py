@@ -146,6 +146,11 @@ def test_lora_run_learns_resumes_and_exports_merged(tmp_path):
     assert any(changed for is_adapter, changed in flags if is_adapter)
     assert not any(changed for is_adapter, changed in flags if not is_adapter)  # the base never moves
 
+    from ecot_jax.inference.policy import ECoTPolicy
+    policy = ECoTPolicy.from_checkpoint(workdir, unnorm_key="bridge_orig", max_new_tokens=8, dtype="float32")
+    out = policy.step(np.zeros((224, 224, 3), np.uint8), "put the red block in the blue bowl")  # unmerged adapters
+    assert out.action.shape == (7,)
+
     hf_dir = export_hf_checkpoint(workdir, tmp_path / "hf", dtype="float32", fill_unused=True, show_progress=False)
     plain_config = import_hf_checkpoint(hf_dir, tmp_path / "reimported", show_progress=False)
     assert plain_config.llm.lora_rank == 0
