@@ -115,7 +115,6 @@ def test_lora_run_learns_resumes_and_exports_merged(tmp_path):
     from ecot_jax.convert.exporter import export_hf_checkpoint
     from ecot_jax.convert.importer import import_hf_checkpoint
     from ecot_jax.data.synthetic import ensure_synthetic
-    from ecot_jax.models.configs import VLAConfig
     from ecot_jax.training import config_defaults
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -136,7 +135,7 @@ def test_lora_run_learns_resumes_and_exports_merged(tmp_path):
     first_params, _ = load_checkpoint(workdir, step=4)
     assert "resumed from step 4" in run(8)
     params, meta = load_checkpoint(workdir, step=8)
-    config = VLAConfig.from_dict(meta["model"])
+    config = meta.model
     assert config.llm.lora_rank == 8 and len(config.llm.lora_targets) == 7
     rows = [json.loads(line) for line in open(workdir / "logs" / "metrics.jsonl")]
     assert rows[-1]["loss"] < rows[0]["loss"]
