@@ -14,10 +14,12 @@ time; the param tree stays stacked.
 Inputs are embeddings, so the VLA can splice patch tokens in; `valid` marks real tokens (pads are
 masked out as keys) and `positions` are the rotary position ids.
 
->>> llm = Llama(cfg.llm)
->>> embeds = llm.apply({"params": p}, tokens, method=Llama.embed)           # [B, S, D]
->>> logits, _ = llm.apply({"params": p}, embeds, positions, valid)         # f32[B, S, V]
->>> logits, cache = llm.apply({"params": p}, embeds, positions, valid, init_cache(cfg.llm, B, 128, "float32"))
+Example (a sketch, not run)::
+
+    llm = Llama(cfg.llm)
+    embeds = llm.apply({"params": p}, tokens, method=Llama.embed)           # [B, S, D]
+    logits, _ = llm.apply({"params": p}, embeds, positions, valid)         # f32[B, S, V]
+    logits, cache = llm.apply({"params": p}, embeds, positions, valid, init_cache(cfg.llm, B, 128, "float32"))
 """
 
 from __future__ import annotations
@@ -42,9 +44,11 @@ def init_cache(cfg: LlamaConfig, batch: int, size: int, dtype) -> KVCache:
 def unstack_layers(llm_params) -> tuple:
     """`params["llm"]` -> one param dict per layer (static slices of the stacked `layers` subtree).
 
-    >>> per_layer = unstack_layers(params["llm"])
-    >>> len(per_layer), per_layer[0]["self_attn"]["q_proj"]["kernel"].shape
-    (4, (512, 512))
+    Example (a sketch, not run)::
+
+        per_layer = unstack_layers(params["llm"])
+        len(per_layer), per_layer[0]["self_attn"]["q_proj"]["kernel"].shape
+        # -> (4, (512, 512))
     """
     stacked = llm_params["layers"]
     depth = jax.tree.leaves(stacked)[0].shape[0]

@@ -4,8 +4,10 @@ Two towers: the fused 3-layer MLP `fc1 Dv -> 4*Dv, GELU, fc2 -> D, GELU, fc3 D -
 (OpenVLA: 2176 -> 8704 -> 4096 -> 4096). One tower: Prismatic's `gelu-mlp`
 `fc1 Dv -> D, GELU, fc2 D -> D`. GELU is exact (erf); every layer has a bias.
 
->>> Projector(llm_width=4096, fused=True).apply({"params": p}, feats)   # feats: [B, 256, 2176]
-[B, 256, 4096]
+Example (a sketch, not run)::
+
+    Projector(llm_width=4096, fused=True).apply({"params": p}, feats)   # feats: [B, 256, 2176]
+    # -> [B, 256, 4096]
 """
 
 from __future__ import annotations

@@ -1,8 +1,10 @@
 """Layer stacking shared by the towers and the LLM: `nn.scan` over one layer class, wrapped in
 `nn.remat` with the configured policy, plus dtype-name resolution.
 
->>> Blocks = stacked_layers(MyBlock, length=4, remat_policy="nothing_saveable", in_axes=())
->>> x, _ = Blocks(..., name="blocks")(x)     # params get a leading [4] axis
+Example (a sketch, not run)::
+
+    Blocks = stacked_layers(MyBlock, length=4, remat_policy="nothing_saveable", in_axes=())
+    x, _ = Blocks(..., name="blocks")(x)     # params get a leading [4] axis
 """
 
 from __future__ import annotations

@@ -5,10 +5,12 @@ Owns: on-device normalisation of uint8 images, patch embedding, the patch-only p
 embedding, the pre-norm blocks, and the feature read-out (output of block `feature_block`,
 prefix tokens dropped, no final norm; blocks after `feature_block` are never created).
 
->>> vit = ViT(get_model_config("tiny").dino, dtype="float32")
->>> params = vit.init(rng, images)["params"]            # images: uint8[B, 224, 224, 3]
->>> vit.apply({"params": params}, images).shape
-(B, 256, 32)
+Example (a sketch, not run)::
+
+    vit = ViT(get_model_config("tiny").dino, dtype="float32")
+    params = vit.init(rng, images)["params"]            # images: uint8[B, 224, 224, 3]
+    vit.apply({"params": params}, images).shape
+    # -> (B, 256, 32)
 """
 
 from __future__ import annotations

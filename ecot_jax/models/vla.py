@@ -9,12 +9,14 @@ Patches go right after the first real token of each row, so left-padded prompts
 (`[pad, pad, BOS, t1, ...]`) become `[pad, pad, BOS, patches, t1, ...]` and every row's last
 prompt token sits in the last slot; with no left padding this is exactly OpenVLA's layout.
 
->>> model = VLA(get_model_config("tiny"))
->>> params = model.init(rng, tokens, images)["params"]               # tokens: int32[B, T]
->>> logits, patch_mask = model.apply({"params": params}, tokens, images)   # f32[B, T + 256, V]
->>> last, cache = model.apply({"params": params}, tokens, images, has_image, token_mask,
-...                           cache_size=512, method=VLA.prefill)
->>> logits, cache = model.apply({"params": params}, last.argmax(-1), cache, method=VLA.decode_step)
+Example (a sketch, not run)::
+
+    model = VLA(get_model_config("tiny"))
+    params = model.init(rng, tokens, images)["params"]               # tokens: int32[B, T]
+    logits, patch_mask = model.apply({"params": params}, tokens, images)   # f32[B, T + 256, V]
+    last, cache = model.apply({"params": params}, tokens, images, has_image, token_mask,
+                              cache_size=512, method=VLA.prefill)
+    logits, cache = model.apply({"params": params}, last.argmax(-1), cache, method=VLA.decode_step)
 """
 
 from __future__ import annotations

@@ -5,11 +5,13 @@ loss is normalised by the targets of the whole global batch), frozen params (sto
 XLA drops their backward), the global grad norm, and the `jax.jit` with explicit in/out shardings
 and the donated state. Params stay float32 (master copy); the model computes in its config dtype.
 
->>> state = init_state(model, tx, jax.random.key(0), mesh, example_batch)   # sharded FSDP
->>> step_fn = make_train_step(model, tx, schedule, mesh, state_shardings(state, mesh),
-...                           grad_accum_steps=1, num_datasets=3, action_tokenizer=actions,
-...                           trainable=trainable_mask(state.params, ()))
->>> state, metrics = step_fn(state, batch)        # metrics: {name: f32[..., 2] (sum, count)}
+Example (a sketch, not run)::
+
+    state = init_state(model, tx, jax.random.key(0), mesh, example_batch)   # sharded FSDP
+    step_fn = make_train_step(model, tx, schedule, mesh, state_shardings(state, mesh),
+                              grad_accum_steps=1, num_datasets=3, action_tokenizer=actions,
+                              trainable=trainable_mask(state.params, ()))
+    state, metrics = step_fn(state, batch)        # metrics: {name: f32[..., 2] (sum, count)}
 """
 
 from __future__ import annotations
