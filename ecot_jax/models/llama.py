@@ -14,10 +14,12 @@ time; the param tree stays stacked.
 Inputs are embeddings, so the VLA can splice patch tokens in; `valid` marks real tokens (pads are
 masked out as keys) and `positions` are the rotary position ids.
 
->>> llm = Llama(cfg.llm)
->>> embeds = llm.apply({"params": p}, tokens, method=Llama.embed)           # [B, S, D]
->>> logits, _ = llm.apply({"params": p}, embeds, positions, valid)         # f32[B, S, V]
->>> logits, cache = llm.apply({"params": p}, embeds, positions, valid, init_cache(cfg.llm, B, 128, "float32"))
+Example (a sketch, not run)::
+
+    llm = Llama(cfg.llm)
+    embeds = llm.apply({"params": p}, tokens, method=Llama.embed)           # [B, S, D]
+    logits, _ = llm.apply({"params": p}, embeds, positions, valid)         # f32[B, S, V]
+    logits, cache = llm.apply({"params": p}, embeds, positions, valid, init_cache(cfg.llm, B, 128, "float32"))
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import jax.numpy as jnp
 
 from ecot_jax.models.configs import LlamaConfig
 from ecot_jax.models.kv_cache import KVCache
+from ecot_jax.models.lora import linear
 from ecot_jax.models.stacking import resolve_dtype, stacked_layers
 
 
@@ -41,9 +44,11 @@ def init_cache(cfg: LlamaConfig, batch: int, size: int, dtype) -> KVCache:
 def unstack_layers(llm_params) -> tuple:
     """`params["llm"]` -> one param dict per layer (static slices of the stacked `layers` subtree).
 
-    >>> per_layer = unstack_layers(params["llm"])
-    >>> len(per_layer), per_layer[0]["self_attn"]["q_proj"]["kernel"].shape
-    (4, (512, 512))
+    Example (a sketch, not run)::
+
+        per_layer = unstack_layers(params["llm"])
+        len(per_layer), per_layer[0]["self_attn"]["q_proj"]["kernel"].shape
+        # -> (4, (512, 512))
     """
     stacked = llm_params["layers"]
     depth = jax.tree.leaves(stacked)[0].shape[0]
@@ -96,7 +101,7 @@ class LlamaAttention(nn.Module):
         heads, kv_heads, head_dim = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
 
         def dense(features, name):
-            return nn.Dense(features, use_bias=False, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
+            return linear(features, name, cfg, self.dtype, self.param_dtype)
 
         q = dense(heads * head_dim, "q_proj")(x).reshape(batch, length, heads, head_dim)
         k = dense(kv_heads * head_dim, "k_proj")(x).reshape(batch, length, kv_heads, head_dim)
@@ -138,7 +143,7 @@ class LlamaMlp(nn.Module):
     @nn.compact
     def __call__(self, x):
         def dense(features, name):
-            return nn.Dense(features, use_bias=False, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
+            return linear(features, name, self.cfg, self.dtype, self.param_dtype)
 
         gate = dense(self.cfg.mlp_dim, "gate_proj")(x)
         up = dense(self.cfg.mlp_dim, "up_proj")(x)

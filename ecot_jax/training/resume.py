@@ -27,6 +27,8 @@ REFUSED_KEYS = {
     "data.prompt_style": "the prompt format recorded in the checkpoint",
     "data.normalization": "the action normalisation recorded in the checkpoint",
     "optimizer.frozen": "the optimizer-state tree",
+    "model.lora.rank": "the adapter params and the optimizer-state tree",
+    "model.lora.targets": "the adapter params and the optimizer-state tree",
     "optimizer.clip_norm": None,  # only refused when clipping is switched on or off (tree changes)
 }
 # Keys that never matter for resuming (or are compared elsewhere).
