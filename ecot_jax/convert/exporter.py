@@ -5,9 +5,11 @@ from the model config), sharded safetensors + index (every tensor in its importe
 import -> export is bit-exact), and the tokenizer files. Reads one stacked param leaf at a time,
 so a 7B export needs a few GB of RAM. Example:
 
->>> export_hf_checkpoint("ckpt/openvla-7b", "hf/openvla-7b")
->>> sorted(os.listdir("hf/openvla-7b"))[:3]
-['config.json', 'model-00001-of-00004.safetensors', 'model-00002-of-00004.safetensors']
+Example (a sketch, not run)::
+
+    export_hf_checkpoint("ckpt/openvla-7b", "hf/openvla-7b")
+    sorted(os.listdir("hf/openvla-7b"))[:3]
+    # -> ['config.json', 'model-00001-of-00004.safetensors', 'model-00002-of-00004.safetensors']
 """
 
 from __future__ import annotations

@@ -6,9 +6,11 @@ depths from the key names, heads from the timm id (or our `vision_num_heads` fie
 `text_config` plus the tensor shapes (vocabulary rows, GQA from `k_proj`). So a tiny checkpoint
 written in the real format imports with no flags. Example:
 
->>> cfg = vla_config_from_hf(json.load(open("openvla-7b/config.json")), shapes)
->>> cfg.llm.vocab_size, cfg.dino.run_depth, cfg.siglip.width
-(32064, 23, 1152)
+Example (a sketch, not run)::
+
+    cfg = vla_config_from_hf(json.load(open("openvla-7b/config.json")), shapes)
+    cfg.llm.vocab_size, cfg.dino.run_depth, cfg.siglip.width
+    # -> (32064, 23, 1152)
 """
 
 from __future__ import annotations

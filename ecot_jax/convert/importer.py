@@ -4,10 +4,12 @@ Owns the import: validate config.json, keys and shapes against the layout the co
 stream the shards one tensor at a time into preallocated, disk-backed (np.memmap) param stacks, so
 a 7B checkpoint converts in bounded RAM at either param dtype. Example:
 
->>> import_hf_checkpoint("openvla-7b", "ckpt/openvla-7b")        # writes ckpt/openvla-7b/0/...
->>> params, meta = load_checkpoint("ckpt/openvla-7b")
->>> meta.prompt_style, meta.model.llm.vocab_size, meta.source.kind
-('pure', 32064, 'openvla-hf')
+Example (a sketch, not run)::
+
+    import_hf_checkpoint("openvla-7b", "ckpt/openvla-7b")        # writes ckpt/openvla-7b/0/...
+    params, meta = load_checkpoint("ckpt/openvla-7b")
+    meta.prompt_style, meta.model.llm.vocab_size, meta.source.kind
+    # -> ('pure', 32064, 'openvla-hf')
 """
 
 from __future__ import annotations

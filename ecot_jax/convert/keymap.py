@@ -5,6 +5,7 @@ index inside a scanned stack (or None), and the layout change (`transpose` for L
 `[out, in] -> [in, out]`, `conv` for `[O, I, kh, kw] -> [kh, kw, I, O]`, `none`). Also says which
 checkpoint tensors the forward never uses (kept as extras). Example:
 
+>>> from ecot_jax.models.configs import get_model_config
 >>> spec = tensor_specs(get_model_config("7b"))["language_model.model.layers.3.self_attn.k_proj.weight"]
 >>> spec.path, spec.layer, spec.layout, spec.hf_shape
 (('llm', 'layers', 'self_attn', 'k_proj', 'kernel'), 3, 'transpose', (4096, 4096))

@@ -6,10 +6,12 @@ data_offsets}, "__metadata__": {...}}`, then the raw little-endian bytes; and th
 Tensors are read one at a time from a memory map (no framework, bfloat16 via ml_dtypes), and
 written one at a time, so neither direction ever holds a whole checkpoint in memory.
 
->>> tensors = ShardedReader(hf_dir)            # reads headers only
->>> tensors.shape("projector.fc1.weight"), tensors.dtype("projector.fc1.weight")
-((8704, 2176), dtype(bfloat16))
->>> x = tensors.read("projector.fc1.weight")   # np.ndarray, bit-exact
+Example (a sketch, not run)::
+
+    tensors = ShardedReader(hf_dir)            # reads headers only
+    tensors.shape("projector.fc1.weight"), tensors.dtype("projector.fc1.weight")
+    # -> ((8704, 2176), dtype(bfloat16))
+    x = tensors.read("projector.fc1.weight")   # np.ndarray, bit-exact
 """
 
 from __future__ import annotations

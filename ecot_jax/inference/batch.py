@@ -2,10 +2,12 @@
 in fixed-size batches (the last one padded by repeating a row), so one compiled program serves
 the whole run.
 
->>> runner = BatchRunner(generator, batch_size=8)
->>> generations = runner.run(images, instructions)       # list[Generation], one per frame
->>> runner.generation_s, runner.batches
-(12.3, 5)
+Example (a sketch, not run)::
+
+    runner = BatchRunner(generator, batch_size=8)
+    generations = runner.run(images, instructions)       # list[Generation], one per frame
+    runner.generation_s, runner.batches
+    # -> (12.3, 5)
 """
 
 from __future__ import annotations

@@ -5,9 +5,11 @@ rewrites the current chain accordingly; the policy then forces the rewritten cha
 high-level part) for a few steps. The LLM is any `client: Callable[[str], str]` (prompt -> reply),
 so no service is tied in (and none is called in tests).
 
->>> corrector = LLMCorrector(client=my_chat_model)                  # e.g. a wrapper around an API
->>> corrector.apply(policy, "the cup is on the right", hold_steps=5)  # uses policy.last_output
-'TASK: put the cup in the bowl PLAN: ... MOVE: move right ...'
+Example (a sketch, not run)::
+
+    corrector = LLMCorrector(client=my_chat_model)                  # e.g. a wrapper around an API
+    corrector.apply(policy, "the cup is on the right", hold_steps=5)  # uses policy.last_output
+    # -> 'TASK: put the cup in the bowl PLAN: ... MOVE: move right ...'
 """
 
 from __future__ import annotations
@@ -36,8 +38,10 @@ def intervention_prompt(instruction: str, chain: str, feedback: str) -> str:
 def extract_chain(reply: str) -> str:
     """The chain in an LLM reply: from the first `TASK:` to the end of that line, code fences removed.
 
-    >>> extract_chain("Sure! Here it is:\\n```\\nTASK: t PLAN: p\\n```")
-    'TASK: t PLAN: p'
+    Example (a sketch, not run)::
+
+        extract_chain("Sure! Here it is:\\n```\\nTASK: t PLAN: p\\n```")
+        # -> 'TASK: t PLAN: p'
     """
     for line in reply.replace("```", "\n").splitlines():
         start = line.find(Tag.TASK.value)

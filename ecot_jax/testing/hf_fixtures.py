@@ -7,10 +7,12 @@ sharded safetensors written by the real `safetensors` library (torch backend) wi
 here independently of `ecot_jax.convert` (timm's ViT keys incl. the blocks, `norm` and SigLIP
 `attn_pool` the forward never uses; OpenVLA's LayerScale `scale_factor`; Llama's keys).
 
->>> cfg = tiny_hf_vla_config()
->>> tensors = random_hf_tensors(cfg, seed=0)
->>> hf_dir = write_hf_checkpoint(tmp_path / "hf", cfg, tensors, dtype="bfloat16", num_shards=2)
->>> logits = torch_vla_logits(cfg, stored_tensors(tensors, "float32"), images, tokens)   # the reference
+Example (a sketch, not run)::
+
+    cfg = tiny_hf_vla_config()
+    tensors = random_hf_tensors(cfg, seed=0)
+    hf_dir = write_hf_checkpoint(tmp_path / "hf", cfg, tensors, dtype="bfloat16", num_shards=2)
+    logits = torch_vla_logits(cfg, stored_tensors(tensors, "float32"), images, tokens)   # the reference
 
 The second half builds the PyTorch references from the same tensors: transformers' models with the
 timm-layout tensors mapped onto them (see `TorchOpenVLA`).

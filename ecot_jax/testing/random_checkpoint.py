@@ -4,8 +4,10 @@ Writes step 0 of a real orbax checkpoint directory (`ecot_jax.checkpoints.Checkp
 randomly initialised params, a tokenizer and dataset statistics, so `ECoTPolicy.from_checkpoint`
 and `eval.py` run end to end before any training (their numbers are those of a random model).
 
->>> directory = save_random_checkpoint("/tmp/ckpt", small_vla_config(), tokenizer_dir, norm_stats)
->>> ECoTPolicy.from_checkpoint(directory, unnorm_key="bridge_orig")
+Example (a sketch, not run)::
+
+    directory = save_random_checkpoint("/tmp/ckpt", small_vla_config(), tokenizer_dir, norm_stats)
+    ECoTPolicy.from_checkpoint(directory, unnorm_key="bridge_orig")
 """
 
 from __future__ import annotations
