@@ -131,15 +131,16 @@ class ChainGenerator:
         return both[len(head):] if both.startswith(head) else both
 
     def generate(self, images: np.ndarray, instructions: Sequence[str], prefixes: Sequence[str], *,
-                 rng=None, max_new_tokens: int | None = None) -> list[Generation]:
-        """`images: uint8[B, H, W, 3]`, one instruction and one forced answer prefix per row."""
+                 rng=None, max_new_tokens: int | None = None, drafts=None, **draft_options) -> list[Generation]:
+        """`images: uint8[B, H, W, 3]`, one instruction and one forced answer prefix per row;
+        `drafts` (one id list per row) and `draft_options` go to the sampler's speculative decode."""
         if not len(images) == len(instructions) == len(prefixes):
             raise ValueError(f"generate: {len(images)} images, {len(instructions)} instructions and "
                              f"{len(prefixes)} prefixes; they must match")
         images = np.stack([prepare_image(im, self.image_size) for im in images])
         prompts = self.prompt_ids(instructions, prefixes)
         bare = self.prompt_ids(instructions, [""] * len(instructions)) if self.reasoning else prompts
-        out = self.sampler(prompts, images, rng=rng, max_new_tokens=max_new_tokens)
+        out = self.sampler(prompts, images, rng=rng, max_new_tokens=max_new_tokens, drafts=drafts, **draft_options)
         self.last_sample = out
         results = []
         for row, (prompt, prefix) in enumerate(zip(prompts, prefixes)):

@@ -2,7 +2,7 @@
 
 Owns loading a policy from a checkpoint directory (our training runs and imported OpenVLA/ECoT
 checkpoints share one layout), choosing the dataset statistics (`unnorm_key`), the reasoning-reuse
-modes (`EveryStep`, `Freeze`, `Async`) and human correction of the chain.
+modes (`EveryStep`, `Freeze`, `Async`, `Speculative`) and human correction of the chain.
 
 >>> policy = ECoTPolicy.from_checkpoint("ckpt/ecot-bridge", unnorm_key="bridge_orig", reuse=Freeze(5))
 >>> out = policy.step(image, "put the carrot on the plate")       # image: uint8[H, W, 3]
@@ -24,7 +24,7 @@ import numpy as np
 
 from ecot_jax.data.normalization import unnormalize_actions
 from ecot_jax.inference.generation import ChainGenerator, Generation, high_level_prefix
-from ecot_jax.inference.reuse import Async, BackgroundReasoner, EveryStep, Freeze, ReuseMode
+from ecot_jax.inference.reuse import Async, BackgroundReasoner, EveryStep, Freeze, ReuseMode, Speculative
 from ecot_jax.inference.sampler import Sampler
 from ecot_jax.inference.samplers import Greedy, SamplingRule
 from ecot_jax.text.chains import ParsedChain, Tag
@@ -175,7 +175,8 @@ class ECoTPolicy:
         prefix, source = self._choose_prefix(image, instruction)
         if rng is None:
             rng = jax.random.fold_in(jax.random.key(0), self.step_index)
-        [generation] = self.generator.generate(np.asarray(image)[None], [instruction], [prefix], rng=rng)
+        [generation] = self.generator.generate(np.asarray(image)[None], [instruction], [prefix], rng=rng,
+                                               **self._speculative_draft(instruction))
         if isinstance(self.reuse, Freeze) and source in ("full", "corrected"):
             # A correction also becomes the chain that later frozen steps reuse.
             self._frozen_prefix = high_level_prefix(generation.chain_text)
@@ -186,6 +187,14 @@ class ECoTPolicy:
         self.last_output, self.last_instruction = output, instruction
         return output
 
+    def _speculative_draft(self, instruction: str) -> dict:
+        """Speculative mode: the previous answer for the same instruction is the draft (none at first)."""
+        if not isinstance(self.reuse, Speculative):
+            return {}
+        same = self.last_output is not None and self.last_instruction == instruction
+        draft = self.last_output.generation.generated_ids.tolist() if same else []
+        return {"drafts": [draft], **self.reuse.sampler_options()}
+
     def _output(self, generation: Generation, source: str, start: float) -> PolicyOutput:
         sample = self.generator.last_sample
         action = unnormalize_actions(generation.normalized_action, self.action_stats, normalization=self.normalization)
@@ -194,7 +203,9 @@ class ECoTPolicy:
             normalized_action=generation.normalized_action, action_ids=generation.action_ids,
             action_valid=generation.action_valid, source=source, forced_prefix=generation.forced_prefix,
             timings={"prefill_s": sample.prefill_s, "decode_s": sample.decode_s,
-                     "total_s": time.perf_counter() - start, "tokens": float(generation.num_tokens)},
+                     "total_s": time.perf_counter() - start, "tokens": float(generation.num_tokens),
+                     **({} if sample.passes is None else {"passes": float(sample.passes),
+                                                         "draft_accepted": float(sample.draft_accepted.sum())})},
             generation=generation,
         )
 

@@ -5,9 +5,14 @@
   part (everything before ` MOVE REASONING:`) is forced and only the rest is generated.
 - `Async()`: a second generator in a background thread keeps producing full chains from the
   newest observation; each foreground step forces the newest chain's high-level part.
+- `Speculative()`: a full chain every step, decoded speculatively with the previous step's answer
+  as the draft (`ecot_jax.inference.speculative`): lossless (greedy: the same tokens as
+  `EveryStep`; sampling: the same distribution), faster where consecutive chains repeat.
 
 >>> Freeze(every=5).regenerate(step_index=10), Freeze(every=5).regenerate(step_index=11)
 (True, False)
+>>> reuse_mode("speculative"), reuse_mode("freeze", freeze_every=3)
+(Speculative(chunk=16, ngram=3), Freeze(every=3))
 """
 
 from __future__ import annotations
@@ -42,7 +47,40 @@ class Async:
     """Foreground steps force the high-level part of the newest background chain."""
 
 
-ReuseMode = EveryStep | Freeze | Async
+@dataclasses.dataclass(frozen=True)
+class Speculative:
+    """Every step in full, with the previous answer as a speculative draft: `chunk` tokens per
+    verify pass, `ngram` matching tokens to re-align with the draft after a disagreement."""
+
+    chunk: int = 16
+    ngram: int = 3
+
+    def __post_init__(self):
+        if self.chunk < 2 or self.ngram < 1:
+            raise ValueError(f"Speculative: chunk must be >= 2 and ngram >= 1, got chunk={self.chunk}, ngram={self.ngram}")
+
+    def regenerate(self, step_index: int) -> bool:
+        return True
+
+    def sampler_options(self) -> dict:
+        return {"draft_chunk": self.chunk, "draft_ngram": self.ngram}
+
+
+ReuseMode = EveryStep | Freeze | Async | Speculative
+REUSE_MODE_NAMES = ("every_step", "freeze", "async", "speculative")
+
+
+def reuse_mode(name: str, *, freeze_every: int = 5, chunk: int = 16, ngram: int = 3) -> ReuseMode:
+    """The reuse mode called `name` (one of `REUSE_MODE_NAMES`), for command lines and configs."""
+    if name == "every_step":
+        return EveryStep()
+    if name == "freeze":
+        return Freeze(freeze_every)
+    if name == "async":
+        return Async()
+    if name == "speculative":
+        return Speculative(chunk, ngram)
+    raise ValueError(f"unknown reuse mode {name!r}; choose one of {REUSE_MODE_NAMES}")
 
 
 class BackgroundReasoner:

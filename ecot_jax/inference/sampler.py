@@ -13,6 +13,13 @@ prompt: the caller tokenizes `prompt + prefix` and the loop continues from there
 
 Prompt lengths are padded up to a bucket (`bucket_length`), so all prompts of lengths 17..32 share
 one compiled program; `Sampler.num_compiles` counts the traces.
+
+Given `drafts` (one list of ids per row, e.g. the previous step's answer), the decode runs as
+lossless speculative decoding instead (`ecot_jax.inference.speculative.DraftVerifier`): the same
+tokens for greedy, the same distribution when sampling, fewer model calls where the draft holds.
+
+    out = sampler([prompt_ids_a], images[:1], drafts=[previous.row(0)])
+    out.passes, out.draft_accepted    # e.g. (10, array([150])): model calls, draft tokens emitted
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ecot_jax.inference.samplers import Greedy, SamplingRule
+from ecot_jax.inference.speculative import DraftVerifier
 from ecot_jax.models.llama import unstack_layers
 
 
@@ -95,6 +103,9 @@ class SampleOutput:
     prompt_length: int  # padded (bucketed) prompt length used
     prefill_s: float
     decode_s: float
+    passes: int | None = None  # model calls of a speculative decode (None: one per token)
+    draft_accepted: np.ndarray | None = None  # int32[B]: draft tokens accepted (speculative decode)
+    draft_proposed: np.ndarray | None = None  # int32[B]: draft tokens proposed (speculative decode)
 
     def row(self, index: int) -> list[int]:
         return self.tokens[index, : self.lengths[index]].tolist()
@@ -109,10 +120,14 @@ class Sampler:
     `split_layers`: the decode loop reads per-layer copies of the stacked layer weights, made once
     per call (a temporary second copy of them), because XLA on CPU copies a layer's slice out of
     `[L, ...]` before every matmul of every token. Default: on when the params live on CPU.
+
+    `draft_chunk`, `draft_ngram`: the speculative decode's tokens per verify pass and re-alignment
+    n-gram (`DraftVerifier`); used only by calls with `drafts`.
     """
 
     def __init__(self, model, params, *, max_new_tokens: int = 1024, rule: SamplingRule = Greedy(),
-                 min_bucket: int = 16, bucket_step: int = 64, split_layers: bool | None = None):
+                 min_bucket: int = 16, bucket_step: int = 64, split_layers: bool | None = None,
+                 draft_chunk: int = 16, draft_ngram: int = 3):
         if max_new_tokens < 1:
             raise ValueError(f"Sampler: max_new_tokens must be >= 1, got {max_new_tokens}")
         self.model = model
@@ -131,6 +146,9 @@ class Sampler:
         self.num_compiles = 0  # traces of the prefill (one per bucket, batch size, budget and text-only or not)
         self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_size",))
         self._decode = jax.jit(self._decode_impl, static_argnames=("rule", "max_new_tokens"))
+        self.draft_chunk, self.draft_ngram = int(draft_chunk), int(draft_ngram)
+        DraftVerifier(None, self.eos_id, self.pad_id, self.draft_chunk, self.draft_ngram)  # checks the options
+        self._speculate = jax.jit(self._speculate_impl, static_argnames=("rule", "max_new_tokens", "chunk", "ngram"))
 
     # -- traced programs ------------------------------------------------------------------------
     def _prefill_impl(self, params, tokens, token_mask, images, has_image, *, cache_size):
@@ -189,17 +207,43 @@ class Sampler:
         final = jax.lax.while_loop(cond, body, state)
         return final.tokens, final.logprobs, final.lengths, final.done
 
+    def _speculate_impl(self, params, logits, cache, rng, drafts, draft_lengths, *, rule, max_new_tokens, chunk, ngram):
+        layer_params = unstack_layers(params["llm"]) if self.split_layers else None
+        cache = cache.unstacked() if self.split_layers else cache
+
+        def decode_chunk(tokens, cache):
+            return self.model.apply({"params": params}, tokens, cache, layer_params, method=type(self.model).decode_chunk)
+
+        verify = DraftVerifier(decode_chunk, self.eos_id, self.pad_id, chunk, ngram)
+        return verify(logits, cache, rng, drafts, draft_lengths, rule=rule, max_new_tokens=max_new_tokens)
+
+    def _pad_drafts(self, drafts: Sequence[Sequence[int]], batch: int, budget: int) -> tuple[np.ndarray, np.ndarray]:
+        """`int32[B, budget]` drafts (cut to the budget: later tokens can never be emitted) and their
+        lengths; one width per budget, so drafts of any length share one compiled program."""
+        if len(drafts) != batch:
+            raise ValueError(f"Sampler: {len(drafts)} drafts for {batch} prompts; pass one (possibly empty) per row")
+        drafts = [[int(t) for t in d][:budget] for d in drafts]
+        padded = np.full((batch, budget), self.pad_id, np.int32)
+        for row, draft in enumerate(drafts):
+            padded[row, :len(draft)] = draft
+        return padded, np.array([len(d) for d in drafts], np.int32)
+
     # -- host API -------------------------------------------------------------------------------
     def prompt_bucket(self, longest_prompt: int) -> int:
         return bucket_length(longest_prompt, self.min_bucket, self.bucket_step)
 
     def __call__(self, prompts: Sequence[Sequence[int]], images: np.ndarray, has_image: np.ndarray | None = None,
                  *, rng: jax.Array | None = None, max_new_tokens: int | None = None,
-                 rule: SamplingRule | None = None) -> SampleOutput:
+                 rule: SamplingRule | None = None, drafts: Sequence[Sequence[int]] | None = None,
+                 draft_chunk: int | None = None, draft_ngram: int | None = None) -> SampleOutput:
         """Continue each prompt (a list of ids starting with BOS) until EOS or the token budget.
 
-        `images: uint8[B, 224, 224, 3]`; `has_image: bool[B]` (default all True).
+        `images: uint8[B, 224, 224, 3]`; `has_image: bool[B]` (default all True); `drafts`: one
+        guess of the continuation per row (may be empty) for a speculative decode, with this call's
+        `draft_chunk` / `draft_ngram` (default: the sampler's).
         """
+        chunk = self.draft_chunk if draft_chunk is None else int(draft_chunk)
+        ngram = self.draft_ngram if draft_ngram is None else int(draft_ngram)
         budget = self.max_new_tokens if max_new_tokens is None else int(max_new_tokens)
         rule = self.rule if rule is None else rule
         images = np.asarray(images)
@@ -212,7 +256,8 @@ class Sampler:
         # A batch without any image skips the towers and the patch slots (VLA.prefill, images=None):
         # the same tokens, without P masked slots in every decode step's attention.
         text_only = not has_image.any()
-        cache_size = length + (0 if text_only else self.num_patches) + budget
+        # A verify pass writes up to draft_chunk slots past the last accepted token.
+        cache_size = length + (0 if text_only else self.num_patches) + budget + (0 if drafts is None else chunk)
         rng = jax.random.key(0) if rng is None else rng
 
         start = time.perf_counter()
@@ -222,9 +267,19 @@ class Sampler:
             logits, cache = self._prefill(self.params, tokens, mask, images, has_image, cache_size=cache_size)
         jax.block_until_ready(logits)
         prefilled = time.perf_counter()
-        out = self._decode(self.params, logits, cache, rng, rule=rule, max_new_tokens=budget)
-        out_tokens, logprobs, lengths, done = jax.device_get(out)
+        stats = {}
+        if drafts is None:
+            out = self._decode(self.params, logits, cache, rng, rule=rule, max_new_tokens=budget)
+            out_tokens, logprobs, lengths, done = jax.device_get(out)
+        else:
+            padded, draft_lengths = self._pad_drafts(drafts, len(prompts), budget)
+            DraftVerifier(None, self.eos_id, self.pad_id, chunk, ngram)  # checks the options before compiling
+            out = self._speculate(self.params, logits, cache, rng, padded, draft_lengths, rule=rule,
+                                  max_new_tokens=budget, chunk=chunk, ngram=ngram)
+            out_tokens, logprobs, lengths, done, stats = jax.device_get(out)
+            stats = {"passes": int(stats["passes"]), "draft_accepted": np.asarray(stats["accepted"]),
+                     "draft_proposed": np.asarray(stats["proposed"])}
         finished = time.perf_counter()
         return SampleOutput(tokens=np.asarray(out_tokens), logprobs=np.asarray(logprobs),
                             lengths=np.asarray(lengths), finished=np.asarray(done), prompt_length=length,
-                            prefill_s=prefilled - start, decode_s=finished - prefilled)
+                            prefill_s=prefilled - start, decode_s=finished - prefilled, **stats)

@@ -2,13 +2,16 @@
 
 Each rule is a frozen (hence hashable) dataclass, so it can be a static argument of `jax.jit`:
 changing the rule recompiles, changing the prompt does not. A rule maps the logits of one decode
-step to the chosen ids:
+step to the chosen ids, and `probs(logits)` is the distribution it samples from (what the
+speculative verifier's acceptance test needs):
 
 >>> logits = jnp.array([[0.0, 3.0, 1.0]])
 >>> Greedy()(logits, jax.random.key(0))
 Array([1], dtype=int32)
 >>> TopP(p=1e-6)(logits, jax.random.key(0))      # p -> 0 keeps only the most likely token
 Array([1], dtype=int32)
+>>> Greedy().probs(logits)
+Array([[0., 1., 0.]], dtype=float32)
 """
 
 from __future__ import annotations
@@ -27,6 +30,10 @@ class Greedy:
         del rng
         return jnp.argmax(logits, axis=-1).astype(jnp.int32)
 
+    def probs(self, logits: jax.Array) -> jax.Array:
+        """One-hot at the argmax."""
+        return jax.nn.one_hot(jnp.argmax(logits, axis=-1), logits.shape[-1], dtype=jnp.float32)
+
 
 @dataclasses.dataclass(frozen=True)
 class Temperature:
@@ -41,6 +48,9 @@ class Temperature:
     def __call__(self, logits: jax.Array, rng: jax.Array) -> jax.Array:
         scaled = logits.astype(jnp.float32) / self.temperature
         return jax.random.categorical(rng, scaled, axis=-1).astype(jnp.int32)
+
+    def probs(self, logits: jax.Array) -> jax.Array:
+        return jax.nn.softmax(logits.astype(jnp.float32) / self.temperature, axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +71,13 @@ class TopP:
             raise ValueError(f"TopP: temperature must be > 0, got {self.temperature}")
 
     def __call__(self, logits: jax.Array, rng: jax.Array) -> jax.Array:
+        return jax.random.categorical(rng, self._nucleus_logits(logits), axis=-1).astype(jnp.int32)
+
+    def probs(self, logits: jax.Array) -> jax.Array:
+        return jax.nn.softmax(self._nucleus_logits(logits), axis=-1)
+
+    def _nucleus_logits(self, logits: jax.Array) -> jax.Array:
+        """Tempered logits, -inf outside the nucleus."""
         scaled = logits.astype(jnp.float32) / self.temperature
         probs = jax.nn.softmax(scaled, axis=-1)
         sorted_probs = jnp.sort(probs, axis=-1)[..., ::-1]
@@ -71,8 +88,7 @@ class TopP:
         threshold = jnp.min(jnp.where(kept_sorted, sorted_probs, jnp.inf), axis=-1, keepdims=True)
         top = jnp.max(probs, axis=-1, keepdims=True)
         keep = (probs >= threshold) | (probs >= top)
-        masked = jnp.where(keep, scaled, -jnp.inf)
-        return jax.random.categorical(rng, masked, axis=-1).astype(jnp.int32)
+        return jnp.where(keep, scaled, -jnp.inf)
 
 
 SamplingRule = Greedy | Temperature | TopP

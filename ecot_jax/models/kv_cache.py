@@ -29,7 +29,7 @@ class KVCache:
     v: jax.Array  # [L, B, C, KV, hd]
     valid: jax.Array  # bool[B, C]: slot holds a real (non-pad) token
     position: jax.Array  # int32[B]: position id the next token of each row gets
-    index: jax.Array  # int32[]: next slot to write
+    index: jax.Array  # int32[]: next slot to write; int32[B] (one per row) in the speculative verifier
 
     @classmethod
     def empty(cls, num_layers: int, batch: int, size: int, num_kv_heads: int, head_dim: int, dtype) -> "KVCache":

@@ -50,6 +50,17 @@ def unstack_layers(llm_params) -> tuple:
     return tuple(jax.tree.map(lambda leaf, i=i: leaf[i], stacked) for i in range(depth))
 
 
+def write_slots(buffer, new, layer, index):
+    """`new: [B, S, KV, hd]` written into `buffer: [L, B, C, KV, hd]` at layer `layer`, slots
+    `[index, index + S)`: one shared `index: int32[]`, or one start per row (`int32[B]`, the
+    speculative verifier's rows accept different numbers of draft tokens)."""
+    new = new.astype(buffer.dtype)
+    if jnp.ndim(index) == 0:
+        return jax.lax.dynamic_update_slice(buffer, new[None], (layer, 0, index, 0, 0))
+    write_row = lambda rows, row_new, start: jax.lax.dynamic_update_slice(rows, row_new[None], (layer, start, 0, 0))  # noqa: E731
+    return jax.vmap(write_row, in_axes=(1, 0, 0), out_axes=1)(buffer, new, index)
+
+
 def rope_tables(positions, head_dim: int, theta: float):
     """`positions: int[B, S]` -> `(cos, sin): f32[B, S, head_dim]`, halves repeated (rotate-half layout)."""
     inv_freq = 1.0 / (theta ** (jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim))
@@ -109,9 +120,8 @@ class LlamaAttention(nn.Module):
             # Write only the new tokens into the full [L, ...] buffer (in place inside the scan
             # carry), then read this layer's slots back for attention.
             cache_k, cache_v = cache_kv
-            start = (layer, 0, cache_index, 0, 0)
-            cache_k = jax.lax.dynamic_update_slice(cache_k, k.astype(cache_k.dtype)[None], start)
-            cache_v = jax.lax.dynamic_update_slice(cache_v, v.astype(cache_v.dtype)[None], start)
+            cache_k = write_slots(cache_k, k, layer, cache_index)
+            cache_v = write_slots(cache_v, v, layer, cache_index)
             keys = jax.lax.dynamic_index_in_dim(cache_k, layer, axis=0, keepdims=False)
             values = jax.lax.dynamic_index_in_dim(cache_v, layer, axis=0, keepdims=False)
             cache_kv = (cache_k, cache_v)
@@ -207,11 +217,15 @@ class Llama(nn.Module):
         else:
             if length > cache.size:
                 raise ValueError(f"Llama: {length} new tokens do not fit a KV cache of {cache.size} slots")
-            key_valid = jax.lax.dynamic_update_slice(cache.valid, valid.astype(bool), (0, cache.index))
-            query_slots = cache.index + jnp.arange(length)
+            if jnp.ndim(cache.index) == 0:
+                key_valid = jax.lax.dynamic_update_slice(cache.valid, valid.astype(bool), (0, cache.index))
+            else:  # one write slot per row
+                key_valid = jax.vmap(lambda row, new, start: jax.lax.dynamic_update_slice(row, new, (start,)))(
+                    cache.valid, valid.astype(bool), cache.index)
+            query_slots = jnp.reshape(cache.index, (-1, 1)) + jnp.arange(length)  # [1 or B, S]
             layer_cache, cache_index = (cache.k, cache.v), cache.index
         key_slots = jnp.arange(key_valid.shape[1])
-        mask = key_valid[:, None, :] & (key_slots[None, None, :] <= query_slots[None, :, None])
+        mask = key_valid[:, None, :] & (key_slots[None, None, :] <= jnp.atleast_2d(query_slots)[:, :, None])
 
         x = embeds.astype(self._dtype)
         if layerwise:

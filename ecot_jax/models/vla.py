@@ -3,7 +3,8 @@
 Owns the sequence layout `[BOS][P patch tokens][tokens[:, 1:]]` (S = T + P), the attention
 validity of each slot (pads and the patch slots of text-only rows are invalid), the position ids
 `cumsum(valid) - 1` (so invalid slots never shift positions), and the four entry points:
-full logits, text-only logits (training), prefill and one-token decode against a KV cache.
+full logits, text-only logits (training), prefill, and one-token or K-token (`decode_chunk`, the
+speculative verifier's) decode against a KV cache.
 
 Patches go right after the first real token of each row, so left-padded prompts
 (`[pad, pad, BOS, t1, ...]`) become `[pad, pad, BOS, patches, t1, ...]` and every row's last
@@ -145,3 +146,19 @@ class VLA(nn.Module):
         valid = jnp.ones(next_token.shape + (1,), bool)
         hidden, cache = self.llm.hidden_states(embeds, cache.position[:, None], valid, cache, layer_params)
         return self.llm.lm_logits(hidden[:, 0]), cache
+
+    def decode_chunk(self, tokens, cache: KVCache, layer_params=None):
+        """Appends `tokens: int32[B, K]` (K per row, at slots `cache.index + [0, K)`) -> (logits
+        f32[B, K, V], cache): logits `[:, i]` predict the token after `tokens[:, i]`, i.e. one
+        forward pass scores K tokens, as a speculative verifier needs. `decode_step` is K = 1.
+
+        `cache.index` may be one start per row (`int32[B]`): rows then keep separate slot counts,
+        so after a verify pass each row rewinds its `index` and `position` to what it accepted
+        (the rejected slots are overwritten by its next pass). The caller keeps every row's
+        `index + K <= cache.size`."""
+        length = tokens.shape[1]
+        embeds = self.llm.embed(tokens)
+        valid = jnp.ones(tokens.shape, bool)
+        positions = cache.position[:, None] + jnp.arange(length, dtype=jnp.int32)[None, :]
+        hidden, cache = self.llm.hidden_states(embeds, positions, valid, cache, layer_params)
+        return self.llm.lm_logits(hidden), cache

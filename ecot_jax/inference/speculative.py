@@ -1,0 +1,230 @@
+"""Lossless speculative decoding against a fixed draft per row: the previous ECoT step's answer.
+
+Owns the verify loop that `Sampler` runs instead of its one-token loop when it is given drafts
+(`Sampler(...)(prompts, images, drafts=...)`). Between consecutive control steps most of an ECoT
+chain repeats (task, plan, objects, often the subtask), so the previous answer is a draft that
+costs nothing to propose. Each pass feeds a chunk `[last token, d_1 .. d_{K-1}]` of the draft
+through the model at once (`VLA.decode_chunk`: K cache slots, one weight read), accepts the
+longest prefix the model agrees with, and always emits one more token of its own: the model's
+choice after the accepted prefix. Rows keep their own cache slot counts (`KVCache.index: int32[B]`),
+so each rewinds to what it accepted and the rejected slots are overwritten by its next pass.
+
+Alignment with the draft: a row drafts from position `ptr` while its text follows the draft. At
+the first disagreement it decodes one token per pass (the plain loop, K = 1, whenever no row has
+anything to propose) until its last `ngram` tokens re-appear in the draft at or after the point
+where it diverged; from there it drafts again. A row's first tokens align only with the start
+of the draft.
+
+Acceptance is the standard speculative-sampling rule for a deterministic draft: draft token `d`
+is accepted with probability `p(d)` under the rule's distribution (`rule.probs`), and after a
+rejection the row's own token is drawn from `p` with `d` removed, renormalised. So the output has
+exactly the distribution of one-token decoding; for `Greedy` (`p` one-hot) it is the same tokens
+(the chunk's logits equal the one-token loop's up to float round-off, which can only matter at an
+exact tie).
+
+Used inside a jitted function (this is what `Sampler` does with its params):
+
+    verify = DraftVerifier(decode_chunk, eos_id=2, pad_id=0, chunk=8)
+    tokens, logprobs, lengths, eos, stats = verify(logits, cache, rng, drafts, draft_lengths,
+                                                   rule=Greedy(), max_new_tokens=64)
+    stats["passes"], stats["accepted"]   # model calls in the loop, draft tokens emitted per row
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from ecot_jax.inference.samplers import Greedy, SamplingRule
+
+
+@flax.struct.dataclass
+class DraftState:
+    """What the verify loop carries (nothing is mutated; each pass returns a new one)."""
+
+    passes: jax.Array  # int32[]: model calls so far
+    chunk_passes: jax.Array  # int32[]: of which K-token verify passes
+    tokens: jax.Array  # int32[B, N]: generated ids, pad after a row's end
+    logprobs: jax.Array  # f32[B, N]: log p(token) under the model's untempered distribution
+    lengths: jax.Array  # int32[B]: generated tokens per row, EOS included
+    eos: jax.Array  # bool[B]: row emitted EOS
+    last: jax.Array  # int32[B]: the newest generated token, not yet in the cache
+    ptr: jax.Array  # int32[B]: draft index of the token expected next; -1 while not aligned
+    floor: jax.Array  # int32[B]: re-alignment looks for the n-gram at or after this draft index
+    accepted: jax.Array  # int32[B]: draft tokens accepted so far
+    proposed: jax.Array  # int32[B]: draft tokens proposed so far
+    cache: Any  # KVCache with a per-row index
+    rng: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class DraftVerifier:
+    """The verify loop (a pure function to `jax.jit`, with `rule` and `max_new_tokens` static).
+
+    `decode_chunk(tokens int32[B, K], cache) -> (logits f32[B, K, V], cache)` is the model's
+    multi-token decode (`VLA.decode_chunk` with the sampler's params); `chunk` is K, the tokens of
+    one verify pass (the newest token + K - 1 draft tokens); `ngram` the tokens that must match the
+    draft again before a row that diverged drafts again.
+    """
+
+    decode_chunk: Callable
+    eos_id: int
+    pad_id: int
+    chunk: int = 16
+    ngram: int = 3
+
+    def __post_init__(self):
+        if self.chunk < 2:
+            raise ValueError(f"DraftVerifier: chunk must be >= 2 (the newest token + at least one draft token), got {self.chunk}")
+        if self.ngram < 1:
+            raise ValueError(f"DraftVerifier: ngram must be >= 1, got {self.ngram}")
+
+    def __call__(self, logits, cache, rng, drafts, draft_lengths, *, rule: SamplingRule, max_new_tokens: int):
+        """`logits: f32[B, V]` after the prompt, `cache` after prefill (shared index), `drafts:
+        int32[B, D]` (pad beyond `draft_lengths: int32[B]`; D >= 1). Returns `(tokens int32[B, N],
+        logprobs f32[B, N], lengths int32[B], eos bool[B], stats)`."""
+        batch = logits.shape[0]
+        budget = max_new_tokens
+        logits = logits.astype(jnp.float32)
+        first = self._choose(rule, logits, jax.random.fold_in(rng, 0))
+        state = DraftState(
+            passes=jnp.zeros((), jnp.int32), chunk_passes=jnp.zeros((), jnp.int32),
+            tokens=jnp.full((batch, budget), self.pad_id, jnp.int32).at[:, 0].set(first),
+            logprobs=jnp.zeros((batch, budget), jnp.float32).at[:, 0].set(_logprob(logits, first)),
+            lengths=jnp.ones((batch,), jnp.int32), eos=first == self.eos_id, last=first,
+            ptr=jnp.full((batch,), -1, jnp.int32), floor=jnp.zeros((batch,), jnp.int32),
+            accepted=jnp.zeros((batch,), jnp.int32), proposed=jnp.zeros((batch,), jnp.int32),
+            cache=cache.replace(index=jnp.broadcast_to(cache.index, (batch,)).astype(jnp.int32)), rng=rng)
+        state = self._realign(state, drafts, draft_lengths)
+
+        def active(s: DraftState) -> jax.Array:
+            return ~s.eos & (s.lengths < budget)
+
+        def has_proposals(s: DraftState) -> jax.Array:
+            return jnp.any(active(s) & (s.ptr >= 0) & (s.ptr < draft_lengths))
+
+        def body(s: DraftState) -> DraftState:
+            verify = lambda s: self._pass(s, drafts, draft_lengths, active(s), rule, budget, self.chunk)  # noqa: E731
+            single = lambda s: self._pass(s, drafts, draft_lengths, active(s), rule, budget, 1)  # noqa: E731
+            return self._realign(jax.lax.cond(has_proposals(s), verify, single, s), drafts, draft_lengths)
+
+        final = jax.lax.while_loop(lambda s: jnp.any(active(s)), body, state)
+        stats = {"passes": final.passes, "chunk_passes": final.chunk_passes, "accepted": final.accepted,
+                 "proposed": final.proposed}
+        return final.tokens, final.logprobs, final.lengths, final.eos, stats
+
+    # -- one model call ---------------------------------------------------------------------------
+    def _pass(self, s: DraftState, drafts, draft_lengths, active, rule, budget: int, width: int) -> DraftState:
+        """Feeds `[last, d_ptr .. d_ptr+width-2]` (just `[last]` for width 1), accepts, emits."""
+        batch = s.last.shape[0]
+        offsets = jnp.arange(width - 1)
+        draft_index = s.ptr[:, None] + offsets[None, :]  # [B, W-1]
+        proposal_ok = active[:, None] & (s.ptr[:, None] >= 0) & (draft_index < draft_lengths[:, None])
+        proposals = jnp.take_along_axis(drafts, jnp.clip(draft_index, 0, drafts.shape[1] - 1), axis=1)
+        proposals = jnp.where(proposal_ok, proposals, self.pad_id)
+        chunk = jnp.concatenate([s.last[:, None], proposals], axis=1)  # [B, W]
+        logits, cache = self.decode_chunk(chunk, s.cache)
+        logits = logits.astype(jnp.float32)  # [B, W, V]: logits[:, i] predict the token after chunk[:, i]
+
+        rng_accept, rng_token = jax.random.split(jax.random.fold_in(s.rng, s.passes + 1))
+        if isinstance(rule, Greedy):
+            agree = jnp.argmax(logits[:, :-1], axis=-1).astype(jnp.int32) == proposals
+        else:
+            probs = rule.probs(logits[:, :-1])  # [B, W-1, V]
+            p_draft = jnp.take_along_axis(probs, proposals[:, :, None], axis=-1)[:, :, 0]
+            agree = jax.random.uniform(rng_accept, p_draft.shape) < p_draft
+        # A draft EOS ends the row: nothing after it can be accepted.
+        after_eos = jnp.cumsum(proposals == self.eos_id, axis=1) - (proposals == self.eos_id) > 0
+        accepted_mask = jnp.cumprod(agree & proposal_ok & ~after_eos, axis=1).astype(bool)
+        accepted = accepted_mask.sum(axis=1).astype(jnp.int32)  # [B]
+        ended_on_eos = jnp.any(accepted_mask & (proposals == self.eos_id), axis=1)
+
+        # The row's own token after the accepted prefix (from the residual after a rejection).
+        at_stop = jnp.take_along_axis(logits, accepted[:, None, None], axis=1)[:, 0]  # [B, V]
+        rejected_token = jnp.take_along_axis(proposals, jnp.minimum(accepted, width - 2)[:, None], axis=1)[:, 0] \
+            if width > 1 else jnp.zeros((batch,), jnp.int32)
+        was_rejected = (jnp.take_along_axis(proposal_ok, jnp.minimum(accepted, width - 2)[:, None], axis=1)[:, 0]
+                        & (accepted < width - 1)) if width > 1 else jnp.zeros((batch,), bool)
+        own = self._choose_residual(rule, at_stop, rejected_token, was_rejected, rng_token)
+
+        # Emitted this pass: the accepted draft tokens, then `own` (unless the draft's EOS ended it).
+        emitted = jnp.concatenate([proposals, jnp.zeros((batch, 1), jnp.int32)], axis=1)  # [B, W]
+        emitted = jnp.where(jnp.arange(width)[None, :] == accepted[:, None], own[:, None], emitted)
+        count = accepted + (~ended_on_eos).astype(jnp.int32)
+        count = jnp.where(active, jnp.minimum(count, budget - s.lengths), 0)
+        write = jnp.arange(width)[None, :] < count[:, None]
+        columns = jnp.where(write, s.lengths[:, None] + jnp.arange(width)[None, :], budget)  # budget: dropped
+        rows = jnp.broadcast_to(jnp.arange(batch)[:, None], columns.shape)
+        tokens = s.tokens.at[rows, columns].set(emitted, mode="drop")
+        logprobs = s.logprobs.at[rows, columns].set(_logprob(logits, emitted), mode="drop")
+        eos = s.eos | jnp.any(write & (emitted == self.eos_id), axis=1)
+        last = jnp.take_along_axis(emitted, jnp.maximum(count - 1, 0)[:, None], axis=1)[:, 0]
+
+        # Rewind each row's cache to what is now known right: `last` and the accepted draft tokens.
+        kept = jnp.where(active, accepted + 1, 0)
+        index = s.cache.index + kept
+        cache = cache.replace(index=index, position=s.cache.position + kept,
+                              valid=cache.valid & (jnp.arange(cache.valid.shape[1])[None, :] < index[:, None]))
+
+        # Still aligned if the own token is the draft's next one too (the whole chunk was accepted).
+        next_index = s.ptr + accepted
+        next_draft = jnp.take_along_axis(drafts, jnp.clip(next_index, 0, drafts.shape[1] - 1)[:, None], axis=1)[:, 0]
+        stays = active & (s.ptr >= 0) & ~ended_on_eos & (next_index < draft_lengths) & (own == next_draft)
+        diverged = active & (s.ptr >= 0) & ~stays
+        return s.replace(
+            passes=s.passes + 1, chunk_passes=s.chunk_passes + int(width > 1), tokens=tokens, logprobs=logprobs,
+            lengths=s.lengths + count, eos=eos, last=jnp.where(active, last, s.last),
+            ptr=jnp.where(stays, next_index + 1, jnp.where(diverged, -1, s.ptr)),
+            floor=jnp.where(stays | diverged, next_index, s.floor),
+            accepted=s.accepted + jnp.minimum(accepted, count),  # emitted draft tokens (count is 0 when inactive)
+            proposed=s.proposed + proposal_ok.sum(axis=1).astype(jnp.int32), cache=cache)
+
+    # -- alignment ------------------------------------------------------------------------------
+    def _realign(self, s: DraftState, drafts, draft_lengths) -> DraftState:
+        """Rows without alignment whose last `ngram` tokens occur in the draft (at or after `floor`,
+        and before its end) draft from just after the earliest such occurrence. While a row has
+        fewer than `ngram` tokens, only the draft's own start counts."""
+        n = self.ngram
+        length = drafts.shape[1]
+        m = jnp.minimum(s.lengths, n)  # [B] tokens to match
+        i = jnp.arange(n)  # compare the last n generated tokens; the first n - m of them are skipped
+        generated = jnp.take_along_axis(s.tokens, jnp.clip(s.lengths[:, None] - n + i[None, :], 0, None), axis=1)  # [B, n]
+        j = jnp.arange(1, length + 1)  # candidate ptr: next expected draft index
+        draft_at = j[None, :, None] - n + i[None, None, :]  # [1, D, n]
+        drafted = drafts[:, jnp.clip(draft_at[0], 0, length - 1)]  # [B, D, n]
+        used = i[None, None, :] >= (n - m)[:, None, None]
+        equal = jnp.all((drafted == generated[:, None, :]) | ~used, axis=-1)  # [B, D]
+        start = j[None, :] - m[:, None]
+        candidate = (equal & (start >= 0) & (start >= s.floor[:, None]) & (j[None, :] < draft_lengths[:, None])
+                     & ((m[:, None] == n) | (start == 0)))
+        found = jnp.any(candidate, axis=1)
+        where = jnp.argmax(candidate, axis=1).astype(jnp.int32) + 1
+        realign = (s.ptr < 0) & found & ~s.eos
+        return s.replace(ptr=jnp.where(realign, where, s.ptr))
+
+    # -- token choice -----------------------------------------------------------------------------
+    @staticmethod
+    def _choose(rule, logits, rng):
+        return rule(logits, rng).astype(jnp.int32)
+
+    @staticmethod
+    def _choose_residual(rule, logits, rejected, was_rejected, rng):
+        """`rule`'s token from `logits: f32[B, V]`; where `was_rejected`, from its distribution
+        with the rejected draft token removed and renormalised (for greedy: the argmax, which the
+        rejected token was not)."""
+        if isinstance(rule, Greedy):
+            return rule(logits, rng).astype(jnp.int32)
+        probs = rule.probs(logits)
+        removed = jnp.where(was_rejected[:, None] & (jnp.arange(probs.shape[-1])[None, :] == rejected[:, None]), 0.0, probs)
+        # p(d) = 1 leaves nothing to sample (and is accepted with probability 1 anyway).
+        removed = jnp.where(removed.sum(-1, keepdims=True) > 0, removed, probs)
+        return jax.random.categorical(rng, jnp.log(removed), axis=-1).astype(jnp.int32)
+
+
+def _logprob(logits, tokens):
+    """log softmax(logits)[tokens]: `logits f32[..., V]`, `tokens int32[...]`."""
+    return jnp.take_along_axis(jax.nn.log_softmax(logits, axis=-1), tokens[..., None], axis=-1)[..., 0]
