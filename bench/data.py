@@ -2,6 +2,7 @@
 
     python bench/data.py                                  # finetune_oxe :tiny data, 20 batches
     python bench/data.py --root /tmp/world --batches 50 --batch-size 64 --threads 4
+    python bench/data.py --batches 2 --json             # one JSON document instead of the table
 
 Times three stages on the same config, each after one warm-up batch: the robot tf.data stream
 alone (read, standardise, normalise, interleave, shuffle, decode + resize), the host batches
@@ -12,7 +13,9 @@ the mesh, prefetch thread). Peak RSS is the process's high-water mark (`ru_maxrs
 from __future__ import annotations
 
 import argparse
+import json
 import resource
+import sys
 import time
 
 from ecot_jax.data import loader as loader_lib
@@ -39,6 +42,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=None, help="global batch (default: config's)")
     parser.add_argument("--threads", type=int, default=None, help="tf.data thread budget")
     parser.add_argument("--shuffle-buffer", type=int, default=None)
+    parser.add_argument("--json", action="store_true", help="print one JSON document instead of the table")
     args = parser.parse_args()
 
     import importlib.util
@@ -66,7 +70,7 @@ def main() -> None:
     robot_rows, _ = mixtures.batch_split(data.global_batch_size, data.robot_fraction, 1)
     print(f"config {args.config}:tiny  mixture {data.mixture}  batch {data.global_batch_size} "
           f"({robot_rows} robot)  threads {data.num_threads}  shuffle {data.shuffle_buffer}  "
-          f"devices {len(mesh.devices.flat)}", flush=True)
+          f"devices {len(mesh.devices.flat)}", flush=True, file=sys.stderr if args.json else sys.stdout)
     results = []
 
     frames, _, _ = mixtures.make_robot_frames(
@@ -87,6 +91,11 @@ def main() -> None:
     results.append(("global device batches (full loader)",
                     timed(iter(loader), args.batches, data.global_batch_size), peak_rss_mib()))
     loader.close()
+    if args.json:
+        print(json.dumps({"bench": "data", "config": args.config, "batch_size": data.global_batch_size,
+                          "batches": args.batches, "stages": [{"stage": name, "frames_per_s": rate, "peak_rss_mib": rss}
+                                                              for name, rate, rss in results]}))
+        return
     for name, rate, rss in results:
         print(f"{name:<40s} {rate:10,.1f} frames/s   peak RSS {rss:8,.0f} MiB")
 

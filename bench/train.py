@@ -1,60 +1,102 @@
-"""Train-step throughput: our jitted JAX step against a PyTorch reference step on CPU.
+"""Train-step throughput: our jitted JAX step against a PyTorch reference step on CPU, each side in
+its own process (`bench/_harness.py`: interleaved repeats, medians and spreads).
 
 The reference is transformers' `LlamaForCausalLM` with transformers' DINOv2-with-registers and
-SigLIP vision models and a torch projector, at the same `small` size, same batch, AdamW with
-the same clip; both in float32 (CPU bf16 is emulated on both sides). Prints examples/s of each,
-their ratio, and the MFU of each against a matmul peak measured in the same run:
+SigLIP vision models and a torch projector, at the same size, same batch, AdamW with the same
+clip; both in float32 (CPU bf16 is emulated on both sides). Prints examples/s of each, their
+ratio, and MFU against the f32 matmul peak each side measures in its own process (JAX: `x @ x`
+jitted; torch: `torch.mm`), with the model FLOPs of `ecot_jax.training.flops`:
 
-    python bench/train.py                      # batch 4, 64 text tokens
-    python bench/train.py --batch_size 2 --steps 2 --warmup 1   # a quick proof that it runs
+    python bench/train.py                      # small, batch 4, 64 text tokens, 3 steps x 5 repeats
+    python bench/train.py --model tiny --batch_size 2 --steps 1 --repeats 1 --json   # quick proof
+    python bench/train.py --sides ours --remat_policy nothing_saveable               # ours alone
 """
 
 from __future__ import annotations
 
-import argparse
-import os
+import sys
 import time
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
+import numpy as np
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from ecot_jax.models import VLA, get_model_config  # noqa: E402
-from ecot_jax.text.actions import ActionTokenizer  # noqa: E402
-from ecot_jax.training import config_defaults, flops, mesh as mesh_lib, optimizer, sharding  # noqa: E402
-from ecot_jax.training import train_step as ts  # noqa: E402
-from ecot_jax.testing.random_batches import random_batch  # noqa: E402
+import _harness
 
 
-def jax_examples_per_s(cfg, batch, steps: int, warmup: int) -> float:
+def add_arguments(parser) -> None:
+    parser.add_argument("--model", default="small")
+    parser.add_argument("--batch_size", type=int, default=4)
+    parser.add_argument("--text_len", type=int, default=64)
+    parser.add_argument("--steps", type=int, default=3, help="train steps per measurement")
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--remat_policy", default="none", help="ours only (the reference keeps every activation)")
+    parser.add_argument("--peak_size", type=int, default=1024, help="square matmul size of the measured peak")
+
+
+def make_batch(cfg, args):
+    from ecot_jax.testing.random_batches import random_batch
+
+    return random_batch(np.random.default_rng(0), batch_size=args.batch_size, text_len=args.text_len,
+                        vocab_size=cfg.base_vocab_size, image_size=cfg.image_size)
+
+
+def _rate(step, rows: int, steps: int, sync=lambda out: None) -> float:
+    start = time.perf_counter()
+    out = None
+    for _ in range(steps):
+        out = step()
+    sync(out)
+    return rows * steps / (time.perf_counter() - start)
+
+
+def ours_setup(args):
+    _harness.assert_not_imported("torch")
+    import jax
+    import jax.numpy as jnp
+
+    from ecot_jax.models import VLA, get_model_config
+    from ecot_jax.text.actions import ActionTokenizer
+    from ecot_jax.training import config_defaults, flops, mesh as mesh_lib, optimizer, sharding
+    from ecot_jax.training import train_step as ts
+
+    cfg = get_model_config(args.model).replace(dtype="float32", remat_policy=args.remat_policy)
+    batch = make_batch(cfg, args)
     model = VLA(cfg)
-    opt_config = config_defaults.base_config().optimizer
     mesh = mesh_lib.make_mesh(1, 1, jax.devices()[:1])
     pshape = ts.params_shape(model)
-    tx, schedule = optimizer.make_optimizer(opt_config, 1000, pshape)
+    tx, schedule = optimizer.make_optimizer(config_defaults.base_config().optimizer, 1000, pshape)
     shardings = ts.state_shardings(ts.state_shape(model, tx, pshape), mesh)
-    state = ts.init_state(model, tx, jax.random.key(0), shardings)
+    state = {"state": ts.init_state(model, tx, jax.random.key(0), shardings)}
     step = ts.make_train_step(model, tx, schedule, mesh, shardings, grad_accum_steps=1, num_datasets=3,
                               action_tokenizer=ActionTokenizer(cfg.base_vocab_size),
                               trainable=optimizer.trainable_mask(pshape, ()))
     device_batch = sharding.global_batch_from_host(batch, mesh)
-    for _ in range(warmup):
-        state, metrics = step(state, device_batch)
-    jax.block_until_ready(metrics)
-    start = time.perf_counter()
-    for _ in range(steps):
-        state, metrics = step(state, device_batch)
-    jax.block_until_ready(metrics)
-    return len(batch["tokens"]) * steps / (time.perf_counter() - start)
+
+    def one():
+        state["state"], metrics = step(state["state"], device_batch)
+        return metrics
+
+    for _ in range(args.warmup):
+        jax.block_until_ready(one())
+    info = {"flops_per_example": flops.train_flops_per_example(cfg, args.text_len, frozen_towers=False),
+            "device": jax.devices()[0].device_kind, "num_patches": cfg.num_patches}
+
+    def measure():
+        return {"examples_per_s": _rate(one, args.batch_size, args.steps, jax.block_until_ready),
+                "matmul_peak_tflops": flops.measure_matmul_tflops(size=args.peak_size, dtype=jnp.float32)}
+
+    return info, measure
 
 
-def torch_examples_per_s(cfg, batch, steps: int, warmup: int) -> float:
+def torch_setup(args):
+    _harness.assert_not_imported("jax")
     import torch
     from transformers import (Dinov2WithRegistersConfig, Dinov2WithRegistersModel, LlamaConfig, LlamaForCausalLM,
                               SiglipVisionConfig, SiglipVisionModel)
 
+    from ecot_jax.models.configs import get_model_config
+
+    cfg = get_model_config(args.model)
+    batch = make_batch(cfg, args)
     torch.manual_seed(0)
     d, s, llm = cfg.dino, cfg.siglip, cfg.llm
     # Towers built with only the blocks the feature needs (our `run_depth`), features before the final norm.
@@ -99,37 +141,55 @@ def torch_examples_per_s(cfg, batch, steps: int, warmup: int) -> float:
         torch.nn.utils.clip_grad_norm_(modules.parameters(), 1.0)
         adamw.step()
 
-    for _ in range(warmup):
+    for _ in range(args.warmup):
         step()
+
+    def peak() -> float:
+        a = torch.ones(args.peak_size, args.peak_size)
+        torch.mm(a, a)
+        best = min(_seconds(lambda: torch.mm(a, a)) for _ in range(5))
+        return 2 * args.peak_size ** 3 / best / 1e12
+
+    return {"threads": torch.get_num_threads()}, lambda: {"examples_per_s": _rate(step, args.batch_size, args.steps),
+                                                          "matmul_peak_tflops": peak()}
+
+
+def _seconds(fn) -> float:
     start = time.perf_counter()
-    for _ in range(steps):
-        step()
-    return len(tokens) * steps / (time.perf_counter() - start)
+    fn()
+    return time.perf_counter() - start
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--model", default="small")
-    parser.add_argument("--batch_size", type=int, default=4)
-    parser.add_argument("--text_len", type=int, default=64)
-    parser.add_argument("--steps", type=int, default=5)
-    parser.add_argument("--warmup", type=int, default=2)
-    args = parser.parse_args()
-
-    cfg = get_model_config(args.model).replace(dtype="float32", remat_policy="none")
-    batch = random_batch(np.random.default_rng(0), batch_size=args.batch_size,
-                         text_len=args.text_len, vocab_size=cfg.base_vocab_size, image_size=cfg.image_size)
-    peak = flops.measure_matmul_tflops(size=1024, dtype=jnp.float32)
-    flops_per_example = flops.train_flops_per_example(cfg, args.text_len, frozen_towers=False)
-    ours = jax_examples_per_s(cfg, batch, args.steps, args.warmup)
-    reference = torch_examples_per_s(cfg, batch, args.steps, args.warmup)
-    print(f"model {args.model}, batch {args.batch_size} x {args.text_len} text tokens + {cfg.num_patches} patches, float32, "
-          f"{jax.devices()[0].device_kind}")
-    print(f"matmul peak (measured, jax f32 1024^2): {peak:.3f} TFLOP/s; model FLOPs/example {flops_per_example / 1e9:.1f} G")
-    for name, rate in (("ecot-jax", ours), ("torch reference", reference)):
-        print(f"{name:16s} {rate:8.3f} examples/s   MFU {flops_per_example * rate / (peak * 1e12):6.1%}")
-    print(f"ratio ecot-jax / torch: {ours / reference:.2f}x")
+def summarize(infos, sides, args):
+    flops = infos.get("ours", {}).get("flops_per_example")
+    lines = [f"model {args.model}, batch {args.batch_size} x {args.text_len} text tokens + patches, float32, "
+             f"remat {args.remat_policy} (ours)"]
+    out = {"mfu": {}}
+    jax_peak = _harness.median(sides, "ours", "matmul_peak_tflops") if "ours" in sides else None
+    for side, label in (("ours", "ecot-jax"), ("torch", "torch reference")):
+        if side not in sides:
+            continue
+        rate = _harness.median(sides, side, "examples_per_s")
+        own_peak = _harness.median(sides, side, "matmul_peak_tflops")
+        line = f"{label:16s} {_harness.fmt(sides, side, 'examples_per_s', digits=3)} examples/s   " \
+               f"matmul peak {own_peak:.3f} TFLOP/s (own process)"
+        if flops:
+            mfu = {"vs_own_peak": flops * rate / (own_peak * 1e12)}
+            if jax_peak:
+                mfu["vs_jax_peak"] = flops * rate / (jax_peak * 1e12)
+            out["mfu"][side] = mfu
+            line += f"   MFU {mfu['vs_own_peak']:.1%} of own peak"
+            if jax_peak:
+                line += f", {mfu['vs_jax_peak']:.1%} of the JAX matmul peak"
+        lines.append(line)
+    if flops:
+        lines.insert(1, f"model FLOPs/example {flops / 1e9:.1f} G")
+    if {"ours", "torch"} <= set(sides):
+        out["ratio_ours_over_torch"] = _harness.median(sides, "ours", "examples_per_s") / \
+            _harness.median(sides, "torch", "examples_per_s")
+        lines.append(f"ratio ecot-jax / torch: {out['ratio_ours_over_torch']:.2f}x")
+    return out, lines
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(_harness.main("train", __doc__, add_arguments, {"ours": ours_setup, "torch": torch_setup}, summarize))

@@ -1,4 +1,10 @@
-"""The OpenVLA / Prismatic model in Flax Linen: configs, ViT towers, projector, Llama, VLA, KV cache."""
+"""The OpenVLA / Prismatic model in Flax Linen: configs, ViT towers, projector, Llama, VLA, KV cache.
+
+The configs import without JAX (a PyTorch-only benchmark process reads them); the modules load
+on first use of their names.
+"""
+
+import importlib
 
 from ecot_jax.models.configs import (
     LlamaConfig,
@@ -6,11 +12,16 @@ from ecot_jax.models.configs import (
     ViTConfig,
     get_model_config,
 )
-from ecot_jax.models.kv_cache import KVCache
-from ecot_jax.models.llama import Llama, init_cache
-from ecot_jax.models.projector import Projector
-from ecot_jax.models.vit import ViT
-from ecot_jax.models.vla import VLA
+
+_LAZY = {"KVCache": "kv_cache", "Llama": "llama", "init_cache": "llama", "Projector": "projector", "ViT": "vit",
+         "VLA": "vla"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"ecot_jax.models.{_LAZY[name]}"), name)
+    raise AttributeError(f"module 'ecot_jax.models' has no attribute {name!r}")
+
 
 __all__ = [
     "KVCache",

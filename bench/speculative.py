@@ -1,0 +1,133 @@
+"""Speculative chain reuse against every-step decoding: ECoT steps/s, draft tokens accepted per
+verify pass, and whether the outputs are identical; each mode in its own process
+(`bench/_harness.py`: interleaved repeats, medians and spreads).
+
+    python bench/speculative.py                               # the memorised demo model, 8 steps
+    python bench/speculative.py --checkpoint runs/finetune_oxe_tiny --episodes 2 --frames 10
+    python bench/speculative.py --steps 2 --repeats 1 --json  # a quick proof that it runs
+
+Without `--checkpoint`: a model (tiny towers, 384-wide 4-layer LLM) memorised on two ECoT chains
+(`demo_checkpoint`), `--steps` policy steps on one of its (image, instruction) pairs: the chain
+repeats exactly, the best case. With `--checkpoint`: the policy runs over consecutive frames of
+`--episodes` scripted tabletop episodes (`ecot_jax.sim`, rendered from the Bridge camera; an
+open-loop replay, so the chains are the ones this policy writes for slowly changing views), one
+episode (policy reset) after the other. Greedy decoding; identical = every step's generated ids
+equal between the two modes.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+import _harness
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--checkpoint", default=None, help="a reasoning checkpoint dir (default: the demo model)")
+    parser.add_argument("--unnorm_key", default=None)
+    parser.add_argument("--steps", type=int, default=8, help="demo model: policy steps per measurement")
+    parser.add_argument("--episodes", type=int, default=2, help="--checkpoint: scripted episodes per measurement")
+    parser.add_argument("--frames", type=int, default=10, help="--checkpoint: consecutive frames per episode")
+    parser.add_argument("--max_new_tokens", type=int, default=256)
+    parser.add_argument("--chunk", type=int, default=16, help="tokens per verify pass")
+    parser.add_argument("--ngram", type=int, default=3)
+
+
+def episode_frames(episodes: int, frames: int, seed: int = 0) -> list[list[tuple[np.ndarray, str]]]:
+    """`episodes` lists of `frames` (image uint8[H, W, 3], instruction) from scripted episodes."""
+    from ecot_jax.data.synthetic.generate import bridge_main_camera
+    from ecot_jax.sim.render import render_view
+    from ecot_jax.sim.scripted import script_pick_and_place
+    from ecot_jax.sim.world import sample_scene
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(episodes):
+        episode = script_pick_and_place(rng, sample_scene(rng))
+        camera = bridge_main_camera(rng)
+        steps = np.linspace(0, episode.num_steps - 1, min(frames, episode.num_steps)).round().astype(int)
+        out.append([(render_view(camera, episode.objects_at(t), episode.gripper_at(t)).image, episode.instruction)
+                    for t in steps])
+    return out
+
+
+def make_setup(mode_name: str):
+    def setup(args):
+        _harness.assert_not_imported("torch")
+        from ecot_jax.inference.policy import ECoTPolicy
+        from ecot_jax.inference.reuse import reuse_mode
+
+        mode = reuse_mode(mode_name, chunk=args.chunk, ngram=args.ngram)
+        if args.checkpoint is None:
+            from ecot_jax.models.configs import LlamaConfig
+            from ecot_jax.testing.random_checkpoint import demo_checkpoint
+
+            llm = LlamaConfig(vocab_size=1088, width=384, depth=4, num_heads=6, num_kv_heads=6, mlp_dim=1024)
+            directory, examples = demo_checkpoint(llm=llm, steps=150, learning_rate=2e-3)
+            episodes = [[(examples[0].image, examples[0].instruction)] * args.steps]
+            unnorm_key = "bridge_orig"
+        else:
+            directory, unnorm_key = args.checkpoint, args.unnorm_key
+            episodes = episode_frames(args.episodes, args.frames)
+        policy = ECoTPolicy.from_checkpoint(directory, unnorm_key=unnorm_key, reuse=mode,
+                                            max_new_tokens=args.max_new_tokens, dtype="float32")
+
+        def run():
+            outputs = []
+            start = time.perf_counter()
+            for frames in episodes:
+                policy.reset()
+                outputs += [policy.step(image, instruction) for image, instruction in frames]
+            return time.perf_counter() - start, outputs
+
+        _, outputs = run()  # compiles every prompt bucket the frames need
+        info = {"generated_ids": [o.generation.generated_ids.tolist() for o in outputs],
+                "finished": float(np.mean([o.generation.finished for o in outputs]))}
+
+        def measure():
+            elapsed, outputs = run()
+            tokens = sum(o.timings["tokens"] for o in outputs)
+            result = {"steps_per_s": len(outputs) / elapsed, "tokens_per_step": tokens / len(outputs)}
+            if mode_name == "speculative":
+                passes = sum(o.timings["passes"] for o in outputs)
+                accepted = sum(o.timings["draft_accepted"] for o in outputs)
+                result.update(passes_per_step=passes / len(outputs), accepted_per_pass=accepted / passes,
+                              accepted_fraction=accepted / tokens)
+            return result
+
+        return info, measure
+
+    return setup
+
+
+def summarize(infos, sides, args):
+    out, lines = {}, []
+    source = f"checkpoint {args.checkpoint}, {args.episodes} episodes x {args.frames} frames" if args.checkpoint \
+        else f"memorised demo model, {args.steps} steps"
+    lines.append(f"{source}, greedy, budget {args.max_new_tokens}, chunk {args.chunk}, ngram {args.ngram}")
+    for side in sides:
+        line = f"  {side:12s} steps/s {_harness.fmt(sides, side, 'steps_per_s')}   tokens/step " \
+               f"{sides[side]['tokens_per_step']['median']:6.1f}"
+        if side == "speculative":
+            s = sides[side]
+            line += f"   passes/step {s['passes_per_step']['median']:.1f}   accepted/pass {s['accepted_per_pass']['median']:.2f}" \
+                    f"   accepted {s['accepted_fraction']['median']:.0%} of tokens"
+        lines.append(line)
+    if {"every_step", "speculative"} <= set(sides):
+        out["identical_outputs"] = infos["every_step"]["generated_ids"] == infos["speculative"]["generated_ids"]
+        out["speedup"] = _harness.median(sides, "speculative", "steps_per_s") / _harness.median(sides, "every_step", "steps_per_s")
+        out["finished_fraction"] = infos["every_step"]["finished"]
+        lines.append(f"speed-up {out['speedup']:.2f}x; identical outputs: {out['identical_outputs']}; "
+                     f"steps that ended with EOS: {out['finished_fraction']:.0%}")
+    for side in infos:
+        infos[side].pop("generated_ids", None)  # compared above; too long for the JSON
+    return out, lines
+
+
+if __name__ == "__main__":
+    sys.exit(_harness.main("speculative", __doc__, add_arguments,
+                           {"every_step": make_setup("every_step"), "speculative": make_setup("speculative")},
+                           summarize, default_repeats=3))

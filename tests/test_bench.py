@@ -1,0 +1,83 @@
+"""The benchmarks run: the harness (one process per side, interleaved, JSON), the forward bench at
+the tiniest shapes with both runtimes, and the prepared GPU check in its `--dry_run` (CPU) form.
+Nothing here times anything; the numbers are the benches' business."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "bench"
+
+
+def run(args, timeout=600, cwd=ROOT):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)  # one CPU device, as a user's shell has
+    done = subprocess.run([sys.executable, *map(str, args)], capture_output=True, text=True, timeout=timeout,
+                          env=env, cwd=cwd)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done
+
+
+def test_harness_runs_each_side_in_its_own_process_interleaved(tmp_path):
+    script = tmp_path / "fake_bench.py"
+    script.write_text(textwrap.dedent(f"""
+        import os, sys, time
+        sys.path.insert(0, {str(BENCH)!r})
+        import _harness
+
+        def add_arguments(parser):
+            parser.add_argument("--value", type=float, default=1.0)
+
+        def make(side, scale):
+            def setup(args):
+                print("noise from a library", flush=True)  # must not break the protocol
+                log = os.path.join(args.bench_dir, "order.txt")
+                def measure():
+                    with open(log, "a") as f:
+                        f.write(side + "\\n")
+                    return {{"value": args.value * scale, "pid": os.getpid()}}
+                return {{"pid": os.getpid(), "torch": "torch" in sys.modules}}, measure
+            return setup
+
+        def summarize(infos, sides, args):
+            with open(os.path.join(args.bench_dir, "order.txt")) as f:
+                order = f.read().split()
+            return {{"order": order}}, ["a line"]
+
+        sys.exit(_harness.main("fake", "doc", add_arguments, {{"a": make("a", 1.0), "b": make("b", 3.0)}}, summarize))
+    """))
+    report = json.loads(run([script, "--repeats", "4", "--value", "2", "--json"]).stdout)
+    assert report["bench"] == "fake" and report["args"]["repeats"] == 4
+    assert report["info"]["a"]["pid"] != report["info"]["b"]["pid"] != os.getpid()
+    assert report["order"] == ["a", "b", "b", "a", "a", "b", "b", "a"]  # interleaved, order alternating
+    assert report["sides"]["a"]["value"] == {"median": 2.0, "min": 2.0, "max": 2.0, "spread": 0.0, "n": 4}
+    assert report["sides"]["b"]["value"]["median"] == 6.0
+    table = run([script, "--repeats", "1", "--sides", "b"]).stdout
+    assert "a line" in table and "1 interleaved repeats" in table
+
+
+def test_forward_bench_smallest_run_prints_json():
+    done = run([BENCH / "forward.py", "--size", "tiny", "--batch", "1", "--tokens", "4", "--steps", "1",
+                "--warmup", "0", "--repeats", "1", "--json"])
+    report = json.loads(done.stdout)
+    assert set(report["sides"]) == {"ours", "torch"}
+    for side in ("ours", "torch"):
+        assert report["sides"][side]["forward_s"]["median"] > 0
+    assert set(report["ratio_ours_over_torch"]) == {"forward", "forward+backward"}
+    assert report["info"]["ours"]["params_m"] == report["info"]["torch"]["params_m"]  # the same weights
+
+
+def test_gpu_check_dry_run():
+    done = run([BENCH / "gpu_check.py", "--dry_run"], timeout=900)
+    report = json.loads(done.stdout)
+    assert report["dry_run"] and set(report["parts"]) == {"train", "decode", "speculative"}
+    for name, part in report["parts"].items():
+        assert part["ok"], (name, part.get("error"), part.get("stderr_tail"))
+    train, decode, spec = (report["parts"][k] for k in ("train", "decode", "speculative"))
+    assert 0 < train["mfu"] and train["step_s"] > 0
+    assert decode["split_layers_on"]["ms_per_token"] > 0 and decode["split_layers_off"]["ms_per_token"] > 0
+    assert spec["identical"] and spec["drafts"]["exact"]["accepted"] > spec["drafts"]["every_8th_wrong"]["accepted"] > 0
