@@ -45,12 +45,14 @@ class Shapes:
     new_tokens: int
     spec_new_tokens: int
     time_box_s: dict
+    max_runs: int = 20  # timed calls per measurement at most (each part also stops at its time box)
 
 
 GPU = Shapes("7b", 12, None, batch=8, text_len=64, prompt_tokens=32, new_tokens=128, spec_new_tokens=256,
              time_box_s={"train": 240, "decode": 170, "speculative": 150})
+# CI boxes are generous: a loaded 2-core runner compiles slowly; two timed calls per measurement.
 DRY = Shapes("tiny", None, 56, batch=2, text_len=16, prompt_tokens=8, new_tokens=8, spec_new_tokens=24,
-             time_box_s={"train": 240, "decode": 240, "speculative": 240})
+             time_box_s={"train": 900, "decode": 900, "speculative": 900}, max_runs=2)
 
 
 def model_config(shapes: Shapes, *, train: bool):
@@ -113,7 +115,7 @@ def part_train(shapes: Shapes, budget_s: float) -> dict:
 
     one()  # compile
     compiled_s = time.perf_counter() - start
-    times = _timed_loop(one, max(1.0, budget_s - compiled_s) * 0.5, min_runs=2)
+    times = _timed_loop(one, max(1.0, budget_s - compiled_s) * 0.5, min_runs=2, max_runs=shapes.max_runs + 1)
     step_s = _median(times[1:]) if len(times) > 2 else times[-1]
     flops_per_example = flops.train_flops_per_example(cfg, shapes.text_len, frozen_towers=False)
     peak, peak_source = flops.peak_tflops_per_device()
@@ -171,7 +173,8 @@ def part_decode(shapes: Shapes, budget_s: float) -> dict:
         sampler([prompt], image, has_image)  # compile
         left = budget_s - (time.perf_counter() - start)
         runs = []
-        _timed_loop(lambda: runs.append(sampler([prompt], image, has_image)), max(1.0, left * (0.4 if split else 0.8)))
+        _timed_loop(lambda: runs.append(sampler([prompt], image, has_image)), max(1.0, left * (0.4 if split else 0.8)),
+                    max_runs=shapes.max_runs)
         ms = [1e3 * r.decode_s / (shapes.new_tokens - 1) for r in runs]
         out[f"split_layers_{'on' if split else 'off'}"] = {"ms_per_token": _median(ms), "runs": len(ms),
                                                            "ms_per_token_all": ms}
@@ -197,12 +200,13 @@ def part_speculative(shapes: Shapes, budget_s: float) -> dict:
     sampler([prompt], image, has_image, drafts=[drafts["exact"]])  # compile
     left = budget_s - (time.perf_counter() - start)
     plain = []
-    _timed_loop(lambda: plain.append(sampler([prompt], image, has_image).decode_s), max(1.0, left * 0.25), min_runs=2)
+    _timed_loop(lambda: plain.append(sampler([prompt], image, has_image).decode_s), max(1.0, left * 0.25), min_runs=2,
+                max_runs=shapes.max_runs)
     out["every_step_decode_s"] = _median(plain)
     for name, draft in drafts.items():
         runs = []
         _timed_loop(lambda: runs.append(sampler([prompt], image, has_image, drafts=[draft])), max(1.0, left * 0.3),
-                    min_runs=2)
+                    min_runs=2, max_runs=shapes.max_runs)
         last = runs[-1]
         decode_s = _median([r.decode_s for r in runs])
         out["drafts"][name] = {

@@ -54,6 +54,26 @@ def episode_frames(episodes: int, frames: int, seed: int = 0) -> list[list[tuple
     return out
 
 
+def shared_demo(bench_dir: str) -> tuple[str, np.ndarray, str]:
+    """The demo checkpoint, trained by the first side and reused by the next (same scratch dir)."""
+    import json
+    import os
+
+    record = os.path.join(bench_dir, "demo.json")
+    if not os.path.exists(record):
+        from ecot_jax.models.configs import LlamaConfig
+        from ecot_jax.testing.random_checkpoint import demo_checkpoint
+
+        llm = LlamaConfig(vocab_size=1088, width=384, depth=4, num_heads=6, num_kv_heads=6, mlp_dim=1024)
+        directory, examples = demo_checkpoint(llm=llm, steps=150, learning_rate=2e-3)
+        np.save(os.path.join(bench_dir, "demo_image.npy"), examples[0].image)
+        with open(record, "w") as f:
+            json.dump({"directory": str(directory), "instruction": examples[0].instruction}, f)
+    with open(record) as f:
+        demo = json.load(f)
+    return demo["directory"], np.load(os.path.join(bench_dir, "demo_image.npy")), demo["instruction"]
+
+
 def make_setup(mode_name: str):
     def setup(args):
         _harness.assert_not_imported("torch")
@@ -62,12 +82,8 @@ def make_setup(mode_name: str):
 
         mode = reuse_mode(mode_name, chunk=args.chunk, ngram=args.ngram)
         if args.checkpoint is None:
-            from ecot_jax.models.configs import LlamaConfig
-            from ecot_jax.testing.random_checkpoint import demo_checkpoint
-
-            llm = LlamaConfig(vocab_size=1088, width=384, depth=4, num_heads=6, num_kv_heads=6, mlp_dim=1024)
-            directory, examples = demo_checkpoint(llm=llm, steps=150, learning_rate=2e-3)
-            episodes = [[(examples[0].image, examples[0].instruction)] * args.steps]
+            directory, image, instruction = shared_demo(args.bench_dir)
+            episodes = [[(image, instruction)] * args.steps]
             unnorm_key = "bridge_orig"
         else:
             directory, unnorm_key = args.checkpoint, args.unnorm_key

@@ -10,6 +10,7 @@ jitted; torch: `torch.mm`), with the model FLOPs of `ecot_jax.training.flops`:
     python bench/train.py                      # small, batch 4, 64 text tokens, 3 steps x 5 repeats
     python bench/train.py --model tiny --batch_size 2 --steps 1 --repeats 1 --json   # quick proof
     python bench/train.py --sides ours --remat_policy nothing_saveable               # ours alone
+    python bench/train.py --model tiny --batch_size 16 --text_len 256 --sides ours --dtype bfloat16  # the main job's step
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--steps", type=int, default=3, help="train steps per measurement")
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--remat_policy", default="none", help="ours only (the reference keeps every activation)")
+    parser.add_argument("--dtype", default="float32", help="ours only: compute dtype (the tiny main job runs bfloat16)")
     parser.add_argument("--peak_size", type=int, default=1024, help="square matmul size of the measured peak")
 
 
@@ -58,7 +60,7 @@ def ours_setup(args):
     from ecot_jax.training import config_defaults, flops, mesh as mesh_lib, optimizer, sharding
     from ecot_jax.training import train_step as ts
 
-    cfg = get_model_config(args.model).replace(dtype="float32", remat_policy=args.remat_policy)
+    cfg = get_model_config(args.model).replace(dtype=args.dtype, remat_policy=args.remat_policy)
     batch = make_batch(cfg, args)
     model = VLA(cfg)
     mesh = mesh_lib.make_mesh(1, 1, jax.devices()[:1])
@@ -163,7 +165,7 @@ def _seconds(fn) -> float:
 def summarize(infos, sides, args):
     flops = infos.get("ours", {}).get("flops_per_example")
     lines = [f"model {args.model}, batch {args.batch_size} x {args.text_len} text tokens + patches, float32, "
-             f"remat {args.remat_policy} (ours)"]
+             f"ours: remat {args.remat_policy}, compute {args.dtype}"]
     out = {"mfu": {}}
     jax_peak = _harness.median(sides, "ours", "matmul_peak_tflops") if "ours" in sides else None
     for side, label in (("ours", "ecot-jax"), ("torch", "torch reference")):

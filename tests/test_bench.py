@@ -72,7 +72,7 @@ def test_forward_bench_smallest_run_prints_json():
 
 
 def test_gpu_check_dry_run():
-    done = run([BENCH / "gpu_check.py", "--dry_run"], timeout=900)
+    done = run([BENCH / "gpu_check.py", "--dry_run"], timeout=2700)
     report = json.loads(done.stdout)
     assert report["dry_run"] and set(report["parts"]) == {"train", "decode", "speculative"}
     for name, part in report["parts"].items():
