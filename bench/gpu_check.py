@@ -152,7 +152,8 @@ def _decode_setup(shapes: Shapes):
         params = model.init(rng, jnp.ones((1, 4), jnp.int32), jnp.zeros((1, size, size, 3), jnp.uint8),
                             jnp.ones((1,), bool), jnp.ones((1, 4), bool))["params"]
         head = params["llm"]["lm_head"]["kernel"]
-        params["llm"]["lm_head"]["kernel"] = head.at[:, cfg.eos_token_id].set(-1e4)  # never stop early
+        # Logit 0 for EOS: (almost) never the argmax of a 32k vocabulary, so 7b answers run the full budget.
+        params["llm"]["lm_head"]["kernel"] = head.at[:, cfg.eos_token_id].set(0.0)
         return params
 
     params = init(jax.random.key(0))
@@ -192,7 +193,7 @@ def part_speculative(shapes: Shapes, budget_s: float) -> dict:
     sampler = Sampler(model, params, max_new_tokens=n, draft_chunk=16)
     base = sampler([prompt], image, has_image)
     answer = base.row(0)
-    out = {"new_tokens": n, "chunk": 16, "drafts": {}}
+    out = {"new_tokens": n, "chunk": 16, "answer_tokens": len(answer), "drafts": {}}
     drafts = {"exact": list(answer)}
     corrupt = list(answer)
     corrupt[8::8] = [(t + 1) % cfg.base_vocab_size for t in corrupt[8::8]]  # every 8th token wrong
@@ -212,6 +213,7 @@ def part_speculative(shapes: Shapes, budget_s: float) -> dict:
         out["drafts"][name] = {
             "decode_s": decode_s, "speedup": out["every_step_decode_s"] / decode_s, "passes": last.passes,
             "accepted": int(last.draft_accepted[0]), "accepted_per_pass": float(last.draft_accepted[0]) / last.passes,
+            "own_tokens": int(last.lengths[0]) - int(last.draft_accepted[0]),
             "identical": last.row(0) == answer, "runs": len(runs)}
     out["identical"] = all(d["identical"] for d in out["drafts"].values())
     return out

@@ -12,7 +12,8 @@ repeats exactly, the best case. With `--checkpoint`: the policy runs over consec
 `--episodes` scripted tabletop episodes (`ecot_jax.sim`, rendered from the Bridge camera; an
 open-loop replay, so the chains are the ones this policy writes for slowly changing views), one
 episode (policy reset) after the other. Greedy decoding; identical = every step's generated ids
-equal between the two modes.
+equal between the two modes. Steps/s is reported over all steps and over the steps after each
+episode's first (which has no previous answer to draft from).
 """
 
 from __future__ import annotations
@@ -92,21 +93,25 @@ def make_setup(mode_name: str):
                                             max_new_tokens=args.max_new_tokens, dtype="float32")
 
         def run():
-            outputs = []
-            start = time.perf_counter()
+            outputs, seconds, later = [], [], []
             for frames in episodes:
                 policy.reset()
-                outputs += [policy.step(image, instruction) for image, instruction in frames]
-            return time.perf_counter() - start, outputs
+                for index, (image, instruction) in enumerate(frames):
+                    start = time.perf_counter()
+                    outputs.append(policy.step(image, instruction))
+                    seconds.append(time.perf_counter() - start)
+                    later.append(index > 0)  # the first step of an episode has no draft
+            return np.array(seconds), np.array(later), outputs
 
-        _, outputs = run()  # compiles every prompt bucket the frames need
+        _, _, outputs = run()  # compiles every prompt bucket the frames need
         info = {"generated_ids": [o.generation.generated_ids.tolist() for o in outputs],
                 "finished": float(np.mean([o.generation.finished for o in outputs]))}
 
         def measure():
-            elapsed, outputs = run()
+            seconds, later, outputs = run()
             tokens = sum(o.timings["tokens"] for o in outputs)
-            result = {"steps_per_s": len(outputs) / elapsed, "tokens_per_step": tokens / len(outputs)}
+            result = {"steps_per_s": len(outputs) / seconds.sum(), "tokens_per_step": tokens / len(outputs),
+                      "later_steps_per_s": later.sum() / seconds[later].sum() if later.any() else float("nan")}
             if mode_name == "speculative":
                 passes = sum(o.timings["passes"] for o in outputs)
                 accepted = sum(o.timings["draft_accepted"] for o in outputs)
@@ -125,7 +130,8 @@ def summarize(infos, sides, args):
         else f"memorised demo model, {args.steps} steps"
     lines.append(f"{source}, greedy, budget {args.max_new_tokens}, chunk {args.chunk}, ngram {args.ngram}")
     for side in sides:
-        line = f"  {side:12s} steps/s {_harness.fmt(sides, side, 'steps_per_s')}   tokens/step " \
+        line = f"  {side:12s} steps/s {_harness.fmt(sides, side, 'steps_per_s')}   after an episode's first step " \
+               f"{_harness.fmt(sides, side, 'later_steps_per_s')}   tokens/step " \
                f"{sides[side]['tokens_per_step']['median']:6.1f}"
         if side == "speculative":
             s = sides[side]
@@ -135,8 +141,11 @@ def summarize(infos, sides, args):
     if {"every_step", "speculative"} <= set(sides):
         out["identical_outputs"] = infos["every_step"]["generated_ids"] == infos["speculative"]["generated_ids"]
         out["speedup"] = _harness.median(sides, "speculative", "steps_per_s") / _harness.median(sides, "every_step", "steps_per_s")
+        out["speedup_after_first_step"] = _harness.median(sides, "speculative", "later_steps_per_s") / \
+            _harness.median(sides, "every_step", "later_steps_per_s")
         out["finished_fraction"] = infos["every_step"]["finished"]
-        lines.append(f"speed-up {out['speedup']:.2f}x; identical outputs: {out['identical_outputs']}; "
+        lines.append(f"speed-up {out['speedup']:.2f}x (after an episode's first step {out['speedup_after_first_step']:.2f}x); "
+                     f"identical outputs: {out['identical_outputs']}; "
                      f"steps that ended with EOS: {out['finished_fraction']:.0%}")
     for side in infos:
         infos[side].pop("generated_ids", None)  # compared above; too long for the JSON
