@@ -111,7 +111,10 @@ def make_setup(mode_name: str):
             seconds, later, outputs = run()
             tokens = sum(o.timings["tokens"] for o in outputs)
             result = {"steps_per_s": len(outputs) / seconds.sum(), "tokens_per_step": tokens / len(outputs),
-                      "later_steps_per_s": later.sum() / seconds[later].sum() if later.any() else float("nan")}
+                      "later_steps_per_s": later.sum() / seconds[later].sum() if later.any() else float("nan"),
+                      # where a step's time goes: the decode loop (what drafting shortens) and the rest
+                      "decode_s_per_step": float(np.mean([o.timings["decode_s"] for o in outputs])),
+                      "other_s_per_step": float(np.mean([o.timings["total_s"] - o.timings["decode_s"] for o in outputs]))}
             if mode_name == "speculative":
                 passes = sum(o.timings["passes"] for o in outputs)
                 accepted = sum(o.timings["draft_accepted"] for o in outputs)
@@ -137,6 +140,8 @@ def summarize(infos, sides, args):
             s = sides[side]
             line += f"   passes/step {s['passes_per_step']['median']:.1f}   accepted/pass {s['accepted_per_pass']['median']:.2f}" \
                     f"   accepted {s['accepted_fraction']['median']:.0%} of tokens"
+        line += f"\n  {'':12s} decode s/step {sides[side]['decode_s_per_step']['median']:.4f}   rest of the step (prefill, " \
+                f"towers, host) {sides[side]['other_s_per_step']['median']:.4f}"
         lines.append(line)
     if {"every_step", "speculative"} <= set(sides):
         out["identical_outputs"] = infos["every_step"]["generated_ids"] == infos["speculative"]["generated_ids"]
@@ -144,8 +149,10 @@ def summarize(infos, sides, args):
         out["speedup_after_first_step"] = _harness.median(sides, "speculative", "later_steps_per_s") / \
             _harness.median(sides, "every_step", "later_steps_per_s")
         out["finished_fraction"] = infos["every_step"]["finished"]
+        out["decode_speedup"] = _harness.median(sides, "every_step", "decode_s_per_step") / \
+            _harness.median(sides, "speculative", "decode_s_per_step")
         lines.append(f"speed-up {out['speedup']:.2f}x (after an episode's first step {out['speedup_after_first_step']:.2f}x); "
-                     f"identical outputs: {out['identical_outputs']}; "
+                     f"decode loop {out['decode_speedup']:.2f}x; identical outputs: {out['identical_outputs']}; "
                      f"steps that ended with EOS: {out['finished_fraction']:.0%}")
     for side in infos:
         infos[side].pop("generated_ids", None)  # compared above; too long for the JSON
