@@ -3,7 +3,7 @@
     python eval.py --checkpoint=runs/tiny/checkpoints [--data_root=data/synthetic] [--episodes=4] [--out=eval_out]
     python eval.py --checkpoint=ckpt/ecot-bridge --data_root=data/tensorflow_datasets --unnorm_key=bridge_orig
     python eval.py --closed_loop --checkpoint=DIR --suites=all --episodes=50 --out=OUT \\
-        [--view=train|ood|both] [--reasoning=every_step|freeze|async] [--batch=N] [--compare=DIR2]
+        [--view=train|ood|both] [--reasoning=every_step|freeze|async|speculative] [--batch=N] [--compare=DIR2]
     python eval.py --closed_loop --policy=expert --episodes=20 --out=OUT      # the scripted expert
 
 Offline: OUT/report.json (action token accuracy, action L1/MSE per dim in normalised and real
@@ -46,7 +46,8 @@ flags.DEFINE_string("env", "tabletop", "Closed loop: the built-in tabletop simul
                     "simpler:<task> (e.g. simpler:widowx_put_eggplant_in_basket) or libero:<suite> (e.g. libero:libero_spatial).")
 flags.DEFINE_string("suites", "all", "Closed loop: comma-separated suites, or all.")
 flags.DEFINE_enum("view", "train", ["train", "ood", "both"], "Closed loop: camera view(s).")
-flags.DEFINE_enum("reasoning", "every_step", ["every_step", "freeze", "async"], "Closed loop: reasoning reuse mode.")
+flags.DEFINE_enum("reasoning", "every_step", ["every_step", "freeze", "async", "speculative"],
+                  "Closed loop: reasoning reuse mode (speculative: lossless draft verification of the previous chain).")
 flags.DEFINE_integer("freeze_every", 5, "Closed loop, --reasoning=freeze: steps between full chains.")
 flags.DEFINE_integer("batch", 8, "Closed loop: envs stepped in lockstep (one batched sampler call per step).")
 flags.DEFINE_string("compare", None, "Closed loop: a second checkpoint (or expert) run on the same seeds, shown side by side.")

@@ -20,7 +20,7 @@ from ecot_jax.eval.closed_loop import EpisodeSpec, run_closed_loop, write_result
 from ecot_jax.eval.closed_loop_report import write_index
 from ecot_jax.eval.closed_loop_stats import format_table
 
-REASONING_MODES = ("every_step", "freeze", "async")
+REASONING_MODES = ("every_step", "freeze", "async", "speculative")  # reuse.REUSE_MODE_NAMES
 VIEW_CHOICES = {"train": ("train",), "ood": ("ood",), "both": ("train", "ood")}
 
 
@@ -99,11 +99,11 @@ class ClosedLoopSettings:
 
 
 def _reuse(settings: ClosedLoopSettings):
-    from ecot_jax.inference.reuse import Async, EveryStep, Freeze
+    from ecot_jax.inference.reuse import reuse_mode
 
     if settings.reasoning not in REASONING_MODES:
         raise ValueError(f"--reasoning={settings.reasoning!r} is not one of {REASONING_MODES}")
-    return {"every_step": EveryStep, "freeze": lambda: Freeze(settings.freeze_every), "async": Async}[settings.reasoning]()
+    return reuse_mode(settings.reasoning, freeze_every=settings.freeze_every)
 
 
 def checkpoint_policy(directory: str, settings: ClosedLoopSettings):

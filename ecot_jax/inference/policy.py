@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-from typing import Any, Sequence
+from typing import Sequence
 
 import jax
 import numpy as np
@@ -238,7 +238,10 @@ class ECoTPolicy:
             action_valid=generation.action_valid, source=source, forced_prefix=generation.forced_prefix,
             # Times are the whole batched call's, shared by its rows.
             timings={"prefill_s": sample.prefill_s, "decode_s": sample.decode_s,
-                     "total_s": time.perf_counter() - start, "tokens": float(generation.num_tokens)},
+                     "total_s": time.perf_counter() - start, "tokens": float(generation.num_tokens),
+                     # Speculative decoding: model calls of the whole batch, draft tokens it accepted.
+                     **({} if sample.passes is None else {"passes": float(sample.passes),
+                                                         "draft_accepted": float(sample.draft_accepted.sum())})},
             generation=generation,
         )
 

@@ -6,6 +6,9 @@
 - `Async()`: a background thread keeps producing full chains from the newest observation of every
   slot (one batched call for all of them); each foreground step forces the newest chain's
   high-level part. Timing-dependent, hence not reproducible step for step.
+- `Speculative()`: a full chain every step, decoded speculatively with the slot's previous answer
+  as the draft (`ecot_jax.inference.speculative`): lossless (greedy: the same tokens as
+  `EveryStep`; sampling: the same distribution), faster where consecutive chains repeat.
 
 A mode is a frozen config; `mode.planner(generator)` builds its `Planner`, which holds the per-slot
 memory (a frozen chain, a background reasoner) of a policy that acts for many envs at once. Each
@@ -15,6 +18,8 @@ mode is a new config class with a `planner` method and a `Planner` subclass; the
 
 >>> Freeze(every=5).regenerate(step_index=10), Freeze(every=5).regenerate(step_index=11)
 (True, False)
+>>> reuse_mode("speculative"), reuse_mode("freeze", freeze_every=3)
+(Speculative(chunk=16, ngram=3), Freeze(every=3))
 >>> planner = Freeze(every=2).planner(generator=None)
 >>> planner.plan(slot=0, step_index=0, image=None, instruction="t", full_prefix="TASK:")
 Plan(prefix='TASK:', source='full')
@@ -36,6 +41,7 @@ class Plan:
 
     prefix: str
     source: str  # "full" | "frozen" | "async" | "corrected" | a new mode's own
+    draft: tuple[int, ...] = ()  # Speculative: the token ids to verify first (the previous answer)
 
 
 class Planner:
@@ -150,7 +156,69 @@ class AsyncPlanner(Planner):
         self._background.close()
 
 
-ReuseMode = EveryStep | Freeze | Async
+@dataclasses.dataclass(frozen=True)
+class Speculative:
+    """Every step in full, with the slot's previous answer as a speculative draft: `chunk` tokens
+    per verify pass, `ngram` matching tokens to re-align with the draft after a disagreement."""
+
+    chunk: int = 16
+    ngram: int = 3
+
+    def __post_init__(self):
+        if self.chunk < 2 or self.ngram < 1:
+            raise ValueError(f"Speculative: chunk must be >= 2 and ngram >= 1, got chunk={self.chunk}, ngram={self.ngram}")
+
+    def regenerate(self, step_index: int) -> bool:
+        return True
+
+    def sampler_options(self) -> dict:
+        return {"draft_chunk": self.chunk, "draft_ngram": self.ngram}
+
+    def planner(self, generator) -> Planner:
+        return SpeculativePlanner(self)
+
+
+class SpeculativePlanner(Planner):
+    """Each slot's previous full answer (for the same instruction) is its draft; the batched call
+    verifies every row's draft (`Sampler(drafts=...)`)."""
+
+    def __init__(self, mode: Speculative):
+        self.mode = mode
+        self._previous: dict[int, tuple[str, tuple[int, ...]]] = {}  # slot -> (instruction, answer ids)
+
+    def reset(self, slot: int) -> None:
+        self._previous.pop(slot, None)
+
+    def plan(self, slot, step_index, image, instruction, full_prefix) -> Plan:
+        instruction_then, ids = self._previous.get(slot, (None, ()))
+        return Plan(full_prefix, "full", draft=ids if instruction_then == instruction else ())
+
+    def generate(self, generator, images, instructions, plans, *, rng=None):
+        return generator.generate(images, instructions, [p.prefix for p in plans], rng=rng,
+                                  drafts=[list(p.draft) for p in plans], **self.mode.sampler_options())
+
+    def record(self, slot, instruction, plan, generation) -> None:
+        if plan.source == "full":  # a corrected answer continues another prefix: no draft for the next step
+            self._previous[slot] = (instruction, tuple(int(t) for t in generation.generated_ids))
+        else:
+            self._previous.pop(slot, None)
+
+
+ReuseMode = EveryStep | Freeze | Async | Speculative
+REUSE_MODE_NAMES = ("every_step", "freeze", "async", "speculative")
+
+
+def reuse_mode(name: str, *, freeze_every: int = 5, chunk: int = 16, ngram: int = 3) -> ReuseMode:
+    """The reuse mode called `name` (one of `REUSE_MODE_NAMES`), for command lines and configs."""
+    if name == "every_step":
+        return EveryStep()
+    if name == "freeze":
+        return Freeze(freeze_every)
+    if name == "async":
+        return Async()
+    if name == "speculative":
+        return Speculative(chunk, ngram)
+    raise ValueError(f"unknown reuse mode {name!r}; choose one of {REUSE_MODE_NAMES}")
 
 
 def padded_batch(rows: int) -> int:

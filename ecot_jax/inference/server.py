@@ -40,7 +40,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from ecot_jax.client import wire
 from ecot_jax.client.wire import WireError, pack_body, unpack_body  # noqa: F401  (re-exported for old callers)
 from ecot_jax.inference.policy import ECoTPolicy, PolicyOutput
-from ecot_jax.inference.reuse import Async, EveryStep, Freeze
+from ecot_jax.inference.reuse import REUSE_MODE_NAMES, reuse_mode
 from ecot_jax.inference.serving import DEFAULT_SESSION, SessionPool, StepBatcher, StepRequest
 
 TOKEN_ENV = "ECOT_SERVER_TOKEN"
@@ -356,7 +356,8 @@ def build_parser() -> argparse.ArgumentParser:
     add("--port", type=int, default=8000, help="0 picks a free port (printed on start)")
     add("--token", default=os.environ.get(TOKEN_ENV) or None,
         help=f"shared token clients send as 'Authorization: Bearer <token>' (default ${TOKEN_ENV})")
-    add("--reuse", choices=("every_step", "freeze", "async"), default="every_step")
+    add("--reuse", choices=REUSE_MODE_NAMES, default="every_step",
+        help="reasoning reuse: speculative = lossless draft verification of the previous chain")
     add("--freeze_every", type=int, default=5, help="steps between full chains with --reuse freeze")
     add("--max_new_tokens", type=int, default=None)
     add("--dtype", default=None, help="compute dtype override, e.g. float32 on CPU")
@@ -385,7 +386,7 @@ def serve(args: argparse.Namespace) -> int:
     warning = exposure_warning(args.host, args.token)
     if warning:
         print(warning, file=sys.stderr, flush=True)
-    reuse = {"every_step": EveryStep(), "freeze": Freeze(args.freeze_every), "async": Async()}[args.reuse]
+    reuse = reuse_mode(args.reuse, freeze_every=args.freeze_every)
     policy = ECoTPolicy.from_checkpoint(args.checkpoint, unnorm_key=args.unnorm_key, reuse=reuse,
                                         max_new_tokens=args.max_new_tokens, dtype=args.dtype)
     server = PolicyServer(policy, args.host, args.port, token=args.token, batch_window_s=args.batch_window_ms / 1e3,
