@@ -22,7 +22,7 @@ mode is a new config class with a `planner` method and a `Planner` subclass; the
 (Speculative(chunk=16, ngram=3), Freeze(every=3))
 >>> planner = Freeze(every=2).planner(generator=None)
 >>> planner.plan(slot=0, step_index=0, image=None, instruction="t", full_prefix="TASK:")
-Plan(prefix='TASK:', source='full')
+Plan(prefix='TASK:', source='full', draft=())
 """
 
 from __future__ import annotations

@@ -4,12 +4,14 @@ Owns prompt padding and bucketing, the immutable sampling state, per-row EOS han
 token budget. Forced prefixes (`TASK:`, or a frozen high-level chain) are simply the end of the
 prompt: the caller tokenizes `prompt + prefix` and the loop continues from there.
 
->>> sampler = Sampler(VLA(config), params, max_new_tokens=64)
->>> out = sampler([prompt_ids_a, prompt_ids_b], images)      # ragged prompts, uint8[2, 224, 224, 3]
->>> out.row(0)        # generated ids of row 0, up to and including EOS
-[312, 77, ..., 2]
->>> out.lengths, out.finished
-(array([40, 64]), array([ True, False]))      # row 1 ran out of budget
+Example (a sketch, not run)::
+
+    sampler = Sampler(VLA(config), params, max_new_tokens=64)
+    out = sampler([prompt_ids_a, prompt_ids_b], images)      # ragged prompts, uint8[2, 224, 224, 3]
+    out.row(0)        # generated ids of row 0, up to and including EOS
+    # -> [312, 77, ..., 2]
+    out.lengths, out.finished
+    # -> (array([40, 64]), array([ True, False]))      # row 1 ran out of budget
 
 Prompt lengths are padded up to a bucket (`bucket_length`), so all prompts of lengths 17..32 share
 one compiled program; `Sampler.num_compiles` counts the traces.
