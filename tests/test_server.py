@@ -211,7 +211,9 @@ def test_idle_lying_and_dying_clients_never_block_the_others(demo, server, local
         assert reply["chain_text"] == local_answers[0].chain_text        # the policy still serves
         # The trickling client gets a 408 once its read deadline passes.
         slow.settimeout(READ_TIMEOUT_S + 5)
-        answer = slow.recv(65536)
+        answer = b""
+        while chunk := slow.recv(65536):  # headers and body may come in separate packets
+            answer += chunk
         assert answer.startswith(b"HTTP/1.0 408") and b"got 10 of 1000 bytes" in answer
     finally:
         idle.close()
