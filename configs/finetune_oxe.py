@@ -7,6 +7,8 @@ samples, robot : vision-language 3:1, AdamW lr 2e-5 constant, wd 0, clip 1.0, 20
 
 from ecot_jax.training import config_defaults
 
+TINY_ECOT_SHARE = 0.5
+
 
 def get_config(variant: str = ""):
     config = config_defaults.base_config()
@@ -19,5 +21,7 @@ def get_config(variant: str = ""):
     config.data.vlm_image_root = "data/llava/images"
     config.data.robot_fraction = 0.75
     config.data.global_batch_size = 256
+    # tiny: half the robot rows carry reasoning (not 13%): at 13% the 200-step main job saw ~400
+    # chains and wrote none that parsed (docs/results.md, "The README main job").
     return config_defaults.apply_variant(config, variant, tiny_mixture="synthetic_oxe_ecot",
-                                         tiny_pinned_shares={"bridge_ecot": 0.13})
+                                         tiny_pinned_shares={"bridge_ecot": TINY_ECOT_SHARE})

@@ -141,8 +141,11 @@ def apply_variant(config: ml_collections.ConfigDict, variant: str | None, *,
         data.max_tokens = min(data.max_tokens, 256)  # the longest synthetic ECoT rows are ~180 tokens
         data.shuffle_buffer = 1000
         data.num_threads = 2
-        config.optimizer.learning_rate = 1e-3
-        config.optimizer.warmup_steps = 10
+        # A 64-wide model from scratch in 200 steps: a high peak rate, cosine-decayed so the
+        # last steps settle (docs/results.md measures the main job with these).
+        config.optimizer.learning_rate = 3e-3
+        config.optimizer.schedule = "cosine"
+        config.optimizer.warmup_steps = 20
         config.checkpoint.every = 100
         config.checkpoint.max_to_keep = 2
         config.checkpoint.keep_every = 0

@@ -1,0 +1,53 @@
+"""The recipes docs/results.md measured, pinned (config values only; no training here).
+
+The README main job (`configs/finetune_oxe.py:tiny`) is only known to write parseable chains with
+these settings; the three rows of the ECoT-vs-baseline table must differ in their answer format
+only (same data, same steps, same model, same optimiser).
+"""
+
+import importlib.util
+import pathlib
+
+import pytest
+
+CONFIGS = pathlib.Path(__file__).resolve().parents[1] / "configs"
+
+
+def load(name: str, variant: str = ""):
+    spec = importlib.util.spec_from_file_location(f"configs_{name}", CONFIGS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config(variant)
+
+
+def test_main_job_tiny_recipe_is_the_measured_one():
+    tiny = load("finetune_oxe", "tiny")
+    assert tiny.model.size == "tiny" and tiny.num_steps == 200
+    assert dict(tiny.data.pinned_shares) == {"bridge_ecot": 0.5}
+    assert (tiny.data.global_batch_size, tiny.data.robot_fraction, tiny.data.max_tokens) == (16, 0.75, 256)
+    o = tiny.optimizer
+    assert (o.learning_rate, o.schedule, o.warmup_steps, o.clip_norm) == (3e-3, "cosine", 20, 1.0)
+    # the real run keeps the paper's recipe
+    real = load("finetune_oxe")
+    assert dict(real.data.pinned_shares) == {"bridge_ecot": 0.13} and real.optimizer.learning_rate == 2e-5
+
+
+@pytest.mark.parametrize("variant", ["tiny", ""])
+def test_paper_rows_differ_only_in_the_answer_format(variant):
+    ecot, naive, openvla = (load(name, variant) for name in ("bridge_ecot", "naive_cot", "openvla_bridge"))
+    layouts = [c.data.chain_layout for c in (ecot, naive, openvla)]
+    assert layouts == ["released", "naive", "none"]
+    for other in (naive, openvla):
+        assert other.model.to_dict() == ecot.model.to_dict()
+        assert other.optimizer.to_dict() == ecot.optimizer.to_dict()
+        assert other.num_steps == ecot.num_steps and other.seed == ecot.seed
+        assert other.data.root == ecot.data.root
+        assert other.data.global_batch_size == ecot.data.global_batch_size
+        assert other.data.robot_fraction == ecot.data.robot_fraction == 1.0
+    # every ECoT row carries reasoning (Bridge-ECoT); the baseline reads the same episodes and
+    # writes actions only (tiny: the same synthetic mixture, its chains dropped by layout "none")
+    assert ecot.data.mixture.endswith("bridge_ecot") and naive.data.mixture == ecot.data.mixture
+    if variant == "tiny":
+        assert openvla.data.mixture == ecot.data.mixture
+    else:
+        assert openvla.data.mixture == "bridge" and openvla.data.reasoning_json == ""
