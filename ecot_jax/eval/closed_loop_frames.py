@@ -26,6 +26,7 @@ from typing import Sequence
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from ecot_jax.eval import visualize
 from ecot_jax.text.chains import parse_chain
 
 BOX_COLOR = (230, 40, 40)
@@ -127,11 +128,5 @@ def draw_step(image: np.ndarray, chain_text: str, *, instruction: str, step: int
 
 
 def save_gif(frames: Sequence[Image.Image], path: str | Path, *, frame_ms: int = 250) -> Path:
-    """An animated, looping GIF of `frames` (the last frame held a little longer)."""
-    if not frames:
-        raise ValueError(f"save_gif: no frames for {path}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    durations = [frame_ms] * (len(frames) - 1) + [frame_ms * 4]
-    frames[0].save(path, save_all=True, append_images=list(frames[1:]), duration=durations, loop=0)
-    return path
+    """An episode's GIF: `visualize.save_gif` with the last frame (the outcome) held 4x longer."""
+    return visualize.save_gif(frames, path, frame_ms=frame_ms, hold_last=4)

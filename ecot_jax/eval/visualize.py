@@ -122,11 +122,12 @@ def render_frame(image: np.ndarray, parsed: ParsedChain | None, true_objects: Se
     return panel
 
 
-def save_gif(frames: Sequence[Image.Image], path: str | Path, *, frame_ms: int = 400) -> Path:
-    """An animated GIF of `frames` (looping)."""
+def save_gif(frames: Sequence[Image.Image], path: str | Path, *, frame_ms: int = 400, hold_last: int = 1) -> Path:
+    """An animated, looping GIF of `frames`; the last frame is shown `hold_last` times as long."""
     if not frames:
         raise ValueError(f"save_gif: no frames for {path}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    frames[0].save(path, save_all=True, append_images=list(frames[1:]), duration=frame_ms, loop=0)
+    durations = [frame_ms] * (len(frames) - 1) + [frame_ms * hold_last]
+    frames[0].save(path, save_all=True, append_images=list(frames[1:]), duration=durations, loop=0)
     return path
