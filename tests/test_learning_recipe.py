@@ -57,7 +57,7 @@ def test_closed_loop_recipe_rows_share_world_model_steps_and_optimiser():
     rows = {row: load("closed_loop_recipe", row) for row in ("ecot", "naive", "baseline")}
     ecot = rows["ecot"]
     assert [rows[r].data.chain_layout for r in rows] == ["released", "naive", "none"]
-    assert ecot.model.size == "mini" and ecot.data.synthetic_episodes == 360
+    assert ecot.model.size == "mini" and ecot.data.synthetic_episodes == 720
     for other in rows.values():
         assert other.model.to_dict() == ecot.model.to_dict()
         assert other.optimizer.to_dict() == ecot.optimizer.to_dict()

@@ -41,7 +41,7 @@ from ecot_jax.sim.splits import check_view
 from ecot_jax.sim.tasks import Task, suite_task
 from ecot_jax.sim.world import Camera
 
-DEFAULT_MAX_STEPS = 60     # expert episodes take 22-40 steps
+DEFAULT_MAX_STEPS = 72     # expert episodes take 30-47 steps
 
 
 def episode_cameras(seed: int, view: str = "train") -> tuple[Camera, Camera]:

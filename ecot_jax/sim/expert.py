@@ -8,8 +8,15 @@ descend, grasp, lift, carry (through a raised sideways midpoint, so an episode's
 not planar and a camera fit on it is well posed), lower, release, retreat, done. A phase is
 left when its goal is reached; when the world disagrees with the plan (the grasp closed on
 nothing, the object slipped away) the expert goes back to approaching the target where it now is.
-Segments are straight and at constant speed (`STEP_METRES`), so the action at every step is a
-function of what the image shows and of the instruction.
+Motion is quantised per axis: each axis moves a full step (`STEP_METRES`, `STEP_RADIANS`) while
+its goal is further than that, then a whole number of quanta (`QUANTUM_METRES`, ...), then the
+residual below half a quantum. So each action dimension takes one of seven values (0, +-1, +-2,
++-3 quanta) or a small residual, and the action at every step is a function of what the image
+shows and of the instruction. Why quantised: a policy decodes each action token by argmax over
+256 bins; with straight constant-speed segments every segment has its own continuous velocity,
+about half of all translation components are exactly 0, and an argmax over a blurred estimate of
+a continuous value lands on the one bin that has mass: 0 (measured: a from-scratch baseline
+then outputs zero motion whatever the image).
 
 Recorded conventions (Bridge's): `states[t] = [x, y, z, roll, pitch, yaw, opening]`;
 `actions[t] = [states[t+1, :6] - states[t, :6], command]` with the absolute gripper command
@@ -38,8 +45,10 @@ from ecot_jax.sim.render import GripperPose
 from ecot_jax.sim.tasks import Task
 from ecot_jax.sim.world import Scene, TableObject
 
-STEP_METRES = 0.04       # translation per step (Bridge-like 20-40 step episodes)
+STEP_METRES = 0.03       # full per-axis translation per step (Bridge-like 25-45 step episodes)
+QUANTUM_METRES = 0.01    # the quantum of the last steps before an axis reaches its goal
 STEP_RADIANS = 0.15
+QUANTUM_RADIANS = 0.05
 PHASES = ("wait", "approach", "descend", "grasp", "lift", "carry", "lower", "release",
           "retreat", "done")
 _REACHED = 1e-6
@@ -103,6 +112,19 @@ class Episode:
         return GripperPose(tuple(float(v) for v in state[:3]), float(state[5]), float(state[6]))
 
 
+def quantised_step(error: np.ndarray, step: float, quantum: float) -> np.ndarray:
+    """The per-axis motion towards a goal `error` away: a full `step` while further than that,
+    then the nearest whole number of quanta, then (below half a quantum) the exact residual.
+
+    >>> quantised_step(np.array([0.1, -0.1, 0.024, 0.004, 0.0]), 0.03, 0.01).round(4).tolist()
+    [0.03, -0.03, 0.02, 0.004, 0.0]
+    """
+    magnitude = np.abs(error)
+    quanta = np.round(magnitude / quantum) * quantum
+    motion = np.where(magnitude >= step, step, np.where(magnitude >= quantum / 2, quanta, magnitude))
+    return np.sign(error) * np.minimum(motion, step)
+
+
 def _quarter_yaw(current: float, obj: TableObject) -> float:
     """A block can be grasped across either pair of faces: the one nearest the current yaw."""
     if obj.kind != "block":
@@ -125,7 +147,6 @@ class Expert:
         self.retreat_lift = float(rng.uniform(0.06, 0.09))
         self.phase = "wait"
         self.phase_steps = 0
-        self.planned = 0
         self.start_xy: np.ndarray | None = None
         self.midpoint: np.ndarray | None = None
         self.yaw: float | None = None
@@ -159,13 +180,6 @@ class Expert:
 
     def _enter(self, phase: str, state: SimState) -> None:
         self.phase, self.phase_steps = phase, 0
-        goal = self._goal(state)
-        if goal is None:
-            self.planned = 0
-            return
-        distance = float(np.linalg.norm(goal[:3] - state.pose[:3]))
-        turn = float(np.abs(goal[3:] - state.pose[3:]).max())
-        self.planned = max(2, math.ceil(max(distance / STEP_METRES, turn / STEP_RADIANS) - 1e-9))
 
     def _reached(self, state: SimState) -> bool:
         goal = self._goal(state)
@@ -221,11 +235,9 @@ class Expert:
         goal = self._goal(state)
         motion = np.zeros(6)
         if goal is not None:
-            remaining = max(1, self.planned - self.phase_steps)
-            motion = (goal - state.pose) / remaining
-            # Segments are planned well inside the env's per-step limits; this only guards them.
-            motion = np.concatenate([np.clip(motion[:3], -MAX_STEP, MAX_STEP),
-                                     np.clip(motion[3:], -MAX_TURN, MAX_TURN)])
+            error = goal - state.pose
+            motion = np.concatenate([quantised_step(error[:3], STEP_METRES, QUANTUM_METRES),
+                                     quantised_step(error[3:], STEP_RADIANS, QUANTUM_RADIANS)])
         self.phase_steps += 1
         label = {"carry_mid": "carry", "reopen": "release", "lift_empty": "lift"}.get(self.phase, self.phase)
         return np.concatenate([motion, [command]]).astype(np.float32), label
