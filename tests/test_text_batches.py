@@ -62,15 +62,15 @@ CHAINS = [build_chain(RECORD, FEATURES, 0), build_chain(RECORD, {"bboxes": FEATU
 def test_robot_rows_equal_reference_construction(tiny_tokenizer, acts, style, supervise_prompt, reference_action_text):
     tok = tiny_tokenizer
     ids = np.stack([action_ids(acts, s) for s in range(3)])
-    batcher = TokenBatcher(tok, 160, style, acts, supervise_prompt=supervise_prompt,
+    batcher = TokenBatcher(tok, 224, style, acts, supervise_prompt=supervise_prompt,
                            reference_action_text=reference_action_text)
     batch = batcher.robot(INSTRUCTIONS, CHAINS, ids)
-    assert batch.tokens.shape == (3, 160) and batch.tokens.dtype == np.int32 and batch.kinds.dtype == np.int8
+    assert batch.tokens.shape == (3, 224) and batch.tokens.dtype == np.int32 and batch.kinds.dtype == np.int8
     for b in range(3):
         ref_ids, ref_labels = reference_ecot(tok, style, INSTRUCTIONS[b], CHAINS[b], ids[b])
         n = len(ref_ids)
         assert batch.tokens[b, :n].tolist() == ref_ids
-        assert batch.token_mask[b].tolist() == [True] * n + [False] * (160 - n)
+        assert batch.token_mask[b].tolist() == [True] * n + [False] * (224 - n)
         assert (batch.tokens[b, n:] == tok.pad_token_id).all() and (batch.kinds[b, n:] == K.PAD).all()
         if supervise_prompt:  # the reference (embodied-CoT issue #32): every token after BOS
             assert batch.loss_mask[b, :n].tolist() == targets(ref_labels)
@@ -108,7 +108,7 @@ def test_plain_openvla_rows_equal_reference(tiny_tokenizer, acts, reference_acti
 @pytest.mark.parametrize("reference_action_text", [False, True])
 def test_token_kinds_cover_each_tag_span(tiny_tokenizer, acts, reference_action_text):
     tok = tiny_tokenizer
-    batcher = TokenBatcher(tok, 160, "vicuna", acts, reference_action_text=reference_action_text)
+    batcher = TokenBatcher(tok, 224, "vicuna", acts, reference_action_text=reference_action_text)
     batch = batcher.robot(INSTRUCTIONS[:1], CHAINS[:1], action_ids(acts, 0)[None])
     kinds, tokens = batch.kinds[0], batch.tokens[0]
     expected = {

@@ -14,6 +14,9 @@ builds it through the same code path as a real OpenVLA / Llama-2 checkpoint's to
 >>> tok = load_tokenizer(train_tiny_tokenizer(["pick up the cup"], tempfile.mkdtemp()))
 >>> tok("pick up").input_ids[0], tok.vocab_size, tok.pad_token_id
 (1, 1024, 1024)
+>>> boxes = load_tokenizer(train_tiny_tokenizer(["box [123, 87]"] * 5, tempfile.mkdtemp()))
+>>> boxes.convert_ids_to_tokens(boxes("[123, 87]").input_ids)
+['<s>', '▁[', '1', '2', '3', ',', '▁', '8', '7', ']']
 """
 
 from __future__ import annotations
@@ -99,8 +102,14 @@ def train_tiny_tokenizer(texts: Iterable[str], out_dir, vocab_size: int = 1024) 
 
     # Train on `▁`-split words, as SentencePiece does (no piece spans two words), so the saved
     # tokenizer (one Metaspace pass without splitting, like transformers' Llama) tokenizes the same.
+    # Digits are split off one by one during training, so no learned piece contains a digit and
+    # every number is tokenized digit by digit, as Llama-2's `split_digits` does ("[123," ->
+    # "▁[", "1", "2", "3", ","): box and gripper coordinates then read coarse-to-fine instead of
+    # as context-dependent pieces such as "[12" + "3,".
     trainer_model = Tokenizer(models.BPE(unk_token="<unk>", byte_fallback=True, fuse_unk=True))
-    trainer_model.pre_tokenizer = pre_tokenizers.Metaspace(replacement=METASPACE, prepend_scheme="always", split=True)
+    trainer_model.pre_tokenizer = pre_tokenizers.Sequence([
+        pre_tokenizers.Metaspace(replacement=METASPACE, prepend_scheme="always", split=True),
+        pre_tokenizers.Digits(individual_digits=True)])
     trainer = trainers.BpeTrainer(vocab_size=num_learned, min_frequency=2, special_tokens=[], initial_alphabet=alphabet,
                                   limit_alphabet=len(alphabet), show_progress=False)
     trainer_model.train_from_iterator(texts, trainer=trainer)
