@@ -34,8 +34,9 @@ flags.DEFINE_string("unnorm_key", None, "Statistics to un-normalise actions with
 flags.DEFINE_integer("episodes", 4, "Offline: held-out episodes (0 = all). Closed loop: episodes per suite and "
                      "view (default 50).")
 flags.DEFINE_integer("batch_size", 8, "Offline: frames per generation batch.")
-flags.DEFINE_integer("max_new_tokens", None, "Token budget per frame (default 1024 with reasoning, 8 without).")
-flags.DEFINE_string("dtype", None, "Compute dtype override, e.g. float32 on CPU.")
+flags.DEFINE_integer("max_new_tokens", None, "Token budget per frame (default: the training row length with "
+                     "reasoning, 1024 when the checkpoint does not record one; 8 without reasoning).")
+flags.DEFINE_string("dtype", "auto", "Compute dtype: auto (float32 on CPU, the checkpoint's elsewhere) or a dtype.")
 flags.DEFINE_integer("step", None, "Checkpoint step (default: latest).")
 flags.DEFINE_integer("gif_episodes", None, "Episodes to draw (offline: 4 in all; closed loop: 2 per suite and view).")
 # Closed loop.

@@ -120,9 +120,27 @@ class CheckpointMeta:
         return self.has_reasoning
 
     @property
+    def training_row_tokens(self) -> int | None:
+        """The training run's row length (`config.data.max_tokens`); None for imports and for
+        configs that did not record it."""
+        value = ((self.config or {}).get("data") or {}).get("max_tokens")
+        return int(value) if isinstance(value, (int, float)) and value > 0 else None
+
+    @property
     def default_max_new_tokens(self) -> int:
-        """1024 with reasoning (the reference), 8 (7 actions + EOS) without."""
-        return 1024 if self.has_reasoning else 8
+        """8 (7 actions + EOS) without reasoning. With reasoning: the training row length when
+        the run recorded one (no chain it learned was longer, and a 1024-token budget would
+        size every step's KV cache several times larger than needed), else 1024 (the
+        reference's budget).
+
+        >>> from ecot_jax.models.configs import get_model_config
+        >>> meta = CheckpointMeta(get_model_config("tiny"), "pure", "ecot", None, CheckpointSource("other"))
+        >>> meta.default_max_new_tokens, meta.replace(config={"data": {"max_tokens": 224}}).default_max_new_tokens
+        (1024, 224)
+        """
+        if not self.has_reasoning:
+            return 8
+        return self.training_row_tokens or 1024
 
     def token_batcher(self, tokenizer, max_len: int = 2048):
         """The `TokenBatcher` that formats prompts exactly as this model was trained."""

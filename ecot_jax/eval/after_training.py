@@ -30,16 +30,12 @@ def final_closed_loop(config: ml_collections.ConfigDict, workdir: str) -> dict |
     from ecot_jax.eval.closed_loop_cli import ClosedLoopSettings, run_closed_loop_eval
 
     out = os.path.join(workdir, "closed_loop")
-    # No chain is longer than the longest training row, so that bounds generation (the default
-    # 1024 new tokens would size every step's KV cache 4x larger than needed); float32 because
-    # XLA's CPU matmuls in bfloat16 are slower, not faster.
-    on_cpu = jax.default_backend() == "cpu"
+    # The token budget defaults to the training row length (CheckpointMeta.default_max_new_tokens),
+    # the dtype to float32 on CPU (ClosedLoopSettings).
     settings = ClosedLoopSettings(
         checkpoint=workdir, suites=str(settings_config.suites), episodes=episodes, view="train",
         batch=min(episodes, 16), out=out, gif_episodes=int(settings_config.gif_episodes),
-        max_steps=int(settings_config.max_steps) or None, reasoning="every_step",
-        max_new_tokens=None if config.data.chain_layout == "none" else int(config.data.max_tokens),
-        dtype="float32" if on_cpu else None)
+        max_steps=int(settings_config.max_steps) or None, reasoning="every_step")
     print(f"closed loop: {episodes} episode(s) per suite ({settings.suites}) on the final checkpoint "
           f"in the tabletop simulator (python eval.py --closed_loop --checkpoint={workdir} ...)", flush=True)
     report = run_closed_loop_eval(settings)

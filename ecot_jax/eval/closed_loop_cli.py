@@ -90,7 +90,7 @@ class ClosedLoopSettings:
     compare: str | None = None  # a second checkpoint (or "expert"), run on the same seeds
     unnorm_key: str | None = None  # default: bridge_orig when the checkpoint has it
     max_new_tokens: int | None = None
-    dtype: str | None = None
+    dtype: str | None = "auto"  # float32 on CPU (inference.policy.resolve_compute_dtype)
     step: int | None = None
     first_seed: int = 0
     max_steps: int | None = None  # a cap on top of the env's own time limit

@@ -34,7 +34,7 @@ class EvalSettings:
     episodes: int | None = 4
     batch_size: int = 8
     max_new_tokens: int | None = None
-    dtype: str | None = None  # compute dtype override (e.g. float32 on CPU)
+    dtype: str | None = "auto"  # float32 on CPU (inference.policy.resolve_compute_dtype)
     step: int | None = None
     gif_episodes: int = 4  # GIFs (and frame PNGs) for the first episodes only
     pngs_per_episode: int = 3
@@ -62,6 +62,7 @@ def evaluate(settings: EvalSettings) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
 
     from ecot_jax.data.normalization import unnormalize_actions
+    from ecot_jax.eval.image_reliance import image_reliance
 
     layout = meta.chain_layout
     episodes = list(held_out_episodes(data_root, stats, dataset=settings.dataset, num_episodes=settings.episodes,
@@ -100,10 +101,13 @@ def evaluate(settings: EvalSettings) -> dict:
         bar.set_postfix(episodes=index + 1, frames_per_s=f"{bar.n / max(time.perf_counter() - started, 1e-9):.2f}")
     bar.close()
     accumulator.generation_s = runner.generation_s
+    metrics = accumulator.summary()
+    metrics["image_reliance"] = image_reliance(generator, [f for e in episodes for f in e.frames],
+                                               max_len=meta.training_row_tokens or 512)
     report = {
         "checkpoint": str(settings.checkpoint), "source": meta.source.description, "step": meta.step,
         "data_root": str(data_root), "dataset": settings.dataset, "unnorm_key": unnorm_key, "chain_layout": layout,
-        "settings": dataclasses.asdict(settings), "metrics": accumulator.summary(), "per_episode": per_episode,
+        "settings": dataclasses.asdict(settings), "metrics": metrics, "per_episode": per_episode,
         "images": images, "wall_s": time.perf_counter() - started,
     }
     with open(out_dir / "report.json", "w") as f:

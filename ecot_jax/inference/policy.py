@@ -250,15 +250,27 @@ class ECoTPolicy:
         return unnormalize_actions(normalized_actions, self.action_stats, normalization=self.normalization)
 
 
+def resolve_compute_dtype(dtype: str | None) -> str | None:
+    """`"auto"`: float32 on a CPU backend (XLA's CPU matmuls in bfloat16 are slower, not
+    faster, and round a tiny model's logits enough to flip greedy tokens), else the
+    checkpoint's own dtype (None). Any other value is returned as given."""
+    if dtype == "auto":
+        return "float32" if jax.default_backend() == "cpu" else None
+    return dtype
+
+
 def load_generator(directory, *, step=None, rule: SamplingRule = Greedy(), max_new_tokens: int | None = None,
                    dtype: str | None = None, eos_in_action: bool = False) -> tuple[ChainGenerator, "CheckpointMeta"]:
     """A `ChainGenerator` (model, params on device, tokenizer, prompt style, layout) and the typed meta
-    of the newest intact step (or `step`)."""
+    of the newest intact step (or `step`). `dtype`: a compute dtype override, "auto"
+    (`resolve_compute_dtype`) or None (the checkpoint's); `max_new_tokens` None:
+    `meta.default_max_new_tokens`."""
     from ecot_jax.checkpoints import TOKENIZER_DIRNAME, CheckpointMeta, load_checkpoint  # noqa: F401
     from ecot_jax.models.vla import VLA
     from ecot_jax.text.tokenizer import load_tokenizer
 
     params, meta = load_checkpoint(directory, step=step)
+    dtype = resolve_compute_dtype(dtype)
     config = meta.model if dtype is None else meta.model.replace(dtype=dtype)
     tokenizer = load_tokenizer(os.path.join(os.fspath(directory), TOKENIZER_DIRNAME))
     if max_new_tokens is None:
