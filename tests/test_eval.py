@@ -117,8 +117,10 @@ def test_eval_cli_end_to_end_on_a_random_checkpoint(world_and_checkpoint):
     metrics = report["metrics"]
     for key in ("action_token_accuracy", "action_l1_normalized_per_dim", "action_mse_real_per_dim",
                 "tag_exact_match", "tag_token_accuracy", "box_mean_iou", "box_recall@0.5",
-                "gripper_px_error_current", "chain_parse_failure_rate", "tokens_per_step", "steps_per_s"):
+                "gripper_px_error_current", "chain_parse_failure_rate", "tokens_per_step", "steps_per_s",
+                "image_reliance"):
         assert key in metrics, key
+    assert metrics["image_reliance"]["frames"] == metrics["frames"] and "ACTION" in metrics["image_reliance"]["accuracy"]
     assert len(metrics["action_l1_real_per_dim"]) == 7 and metrics["tokens_per_step"] <= 12
     assert report["unnorm_key"] == "bridge_orig" and report["per_episode"][0]["frames"] == metrics["frames"] > 5
     assert "MOVE:" in metrics["tag_exact_match"]  # the world's reasoning was joined
@@ -126,3 +128,34 @@ def test_eval_cli_end_to_end_on_a_random_checkpoint(world_and_checkpoint):
     assert gif.n_frames == metrics["frames"]
     pngs = [name for name in report["images"] if name.endswith(".png")]
     assert len(pngs) == 3 and Image.open(out / pngs[0]).size == gif.size
+
+
+def test_image_reliance_is_zero_when_the_projector_sees_nothing(world_and_checkpoint):
+    """The probe scores each row with its own and with another episode's image; a model whose
+    patch tokens do not depend on the image (projector zeroed) relies on it by exactly 0, while
+    the random model's accuracies come from two different forward passes."""
+    import jax
+
+    from ecot_jax.eval.episodes import held_out_episodes
+    from ecot_jax.eval.image_reliance import image_reliance
+    from ecot_jax.inference.policy import load_generator
+
+    world, checkpoint, _ = world_and_checkpoint
+    generator, meta = load_generator(checkpoint, dtype="float32")
+    stats = meta.norm_stats["bridge_orig"]
+    episodes = list(held_out_episodes(world, stats, dataset="bridge_orig", num_episodes=2,
+                                      chain_layout=meta.chain_layout, image_size=generator.image_size))
+    frames = [f for e in episodes for f in e.frames][:6]
+    result = image_reliance(generator, frames, max_len=256, batch_size=4)
+    assert result["frames"] == 6 and "ACTION" in result["accuracy"]
+    for kind, acc in result["accuracy"].items():
+        assert 0.0 <= acc <= 1.0
+        assert result["image_reliance"][kind] == pytest.approx(acc - result["accuracy_other_image"][kind])
+
+    params = jax.tree_util.tree_map(lambda x: x, generator.sampler.params)
+    params["projector"] = jax.tree_util.tree_map(lambda x: x * 0, params["projector"])
+    generator.sampler.params = params
+    blind = image_reliance(generator, frames, max_len=256, batch_size=4)
+    assert set(blind["image_reliance"]) == set(result["image_reliance"])
+    assert all(value == 0.0 for value in blind["image_reliance"].values())
+    assert image_reliance(generator, frames[:1])["image_reliance"] == {}

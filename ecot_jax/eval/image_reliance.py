@@ -1,0 +1,85 @@
+"""Does a policy look at its image? Teacher-forced token accuracy with each frame's own image
+against the same rows shown another episode's image.
+
+A VLA trained from scratch can reach a low loss while ignoring the image: actions and most of a
+chain are predictable from the instruction and the text already written (the marginal of a
+phase, the usual box of an object). Generation metrics alone do not show this; this probe
+does. For every frame the training row (prompt, ground-truth chain, action tokens) is scored
+twice, once with its image and once with the image of a frame `len(frames) // 2` places away
+(another episode when frames come episode by episode). `image_reliance[kind]` is the drop in
+accuracy for that token kind: about 0 for a model that does not use the image, large for one
+whose boxes, gripper points or actions come from what it sees.
+
+>>> reliance = {"ACTION": 0.31, "GRIPPER_POSITION": 0.0}
+>>> sorted(k for k, v in reliance.items() if v > 0.05)
+['ACTION']
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from ecot_jax.text.kinds import TokenKind
+
+
+def _kind_name(kind: int) -> str:
+    return TokenKind(kind).name
+
+
+def teacher_forced_hits(model, params, batch, images: np.ndarray) -> dict[str, tuple[int, int]]:
+    """`{kind name: (correct, scored)}` of greedy next-token predictions at the supervised slots
+    of `batch` (a `TokenBatch`) with `images` uint8[B, H, W, 3]."""
+    import jax.numpy as jnp
+
+    from ecot_jax.models.vla import VLA
+
+    logits = model.apply({"params": params}, jnp.asarray(batch.tokens), jnp.asarray(images),
+                         jnp.ones((len(images),), bool), jnp.asarray(batch.token_mask), method=VLA.text_logits)
+    predicted = np.asarray(jnp.argmax(logits[:, :-1], axis=-1))
+    targets, scored = batch.tokens[:, 1:], batch.loss_mask[:, 1:]
+    kinds = batch.kinds[:, 1:]
+    hits = {}
+    for kind in np.unique(kinds[scored]):
+        where = scored & (kinds == kind)
+        hits[_kind_name(int(kind))] = (int((predicted == targets)[where].sum()), int(where.sum()))
+    return hits
+
+
+def image_reliance(generator, frames: Sequence, *, max_len: int = 512, batch_size: int = 8) -> dict:
+    """Teacher-forced accuracy per token kind with own and with other frames' images.
+
+    `generator`: a `ChainGenerator` (its sampler's model and params, its batcher); `frames`:
+    `EvalFrame`s (model_image, instruction, chain, normalized_action); `max_len`: the row
+    length (the training run's; longer chains lose tags from the end, as in training). Returns
+    `{"frames", "accuracy": {kind: acc}, "accuracy_other_image": {kind: acc},
+    "image_reliance": {kind: acc - acc_other}}`; empty dicts for fewer than two frames.
+    """
+    frames = list(frames)
+    result = {"frames": len(frames), "accuracy": {}, "accuracy_other_image": {}, "image_reliance": {}}
+    if len(frames) < 2:
+        return result
+    from ecot_jax.text.batches import TokenBatcher
+
+    model, params = generator.sampler.model, generator.sampler.params
+    batcher = TokenBatcher(generator.tokenizer, max_len, generator.batcher.prompt_style, generator.action_tokenizer,
+                           action_tag=generator.reasoning)
+    images = np.stack([f.model_image for f in frames])
+    others = np.roll(images, len(frames) // 2, axis=0)
+    totals: dict[str, dict[str, list[int]]] = {"own": {}, "other": {}}
+    for start in range(0, len(frames), batch_size):
+        chunk = frames[start:start + batch_size]
+        action_ids = np.stack([generator.action_tokenizer.encode(f.normalized_action) for f in chunk])
+        batch = batcher.robot([f.instruction for f in chunk], [f.chain or "" for f in chunk], action_ids)
+        for name, pictures in (("own", images), ("other", others)):
+            for kind, (correct, scored) in teacher_forced_hits(model, params, batch, pictures[start:start + len(chunk)]).items():
+                total = totals[name].setdefault(kind, [0, 0])
+                total[0] += correct
+                total[1] += scored
+    for kind, (correct, scored) in totals["own"].items():
+        other_correct, other_scored = totals["other"][kind]
+        result["accuracy"][kind] = correct / scored
+        result["accuracy_other_image"][kind] = other_correct / other_scored
+        result["image_reliance"][kind] = correct / scored - other_correct / other_scored
+    return result
