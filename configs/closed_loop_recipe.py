@@ -8,7 +8,7 @@ steps and optimiser, each sized to train on a 2-core CPU in well under 45 minute
     python eval.py --closed_loop --checkpoint=runs/recipe_ecot --suites=all --view=both \\
         --episodes=50 --dtype=float32 --max_new_tokens=320 --out=runs/recipe_ecot/closed_loop
 
-The first run generates the world (`data/synthetic_n720`: 720 Bridge episodes, ~5 CPU-minutes);
+The first run generates the world (`data/recipe_world`: 720 Bridge episodes, ~5 CPU-minutes);
 the others reuse it. Each row is the `:tiny` variant of its paper config (`bridge_ecot.py`,
 `naive_cot.py`, `openvla_bridge.py`) with the overrides below; only the chain layout and the
 row length (what each layout needs) differ between the rows.
@@ -18,11 +18,11 @@ import importlib.util
 import pathlib
 
 ROWS = {"ecot": "bridge_ecot.py", "naive": "naive_cot.py", "baseline": "openvla_bridge.py"}
-WORLD_ROOT = "data/synthetic_n720"
+WORLD_ROOT = "data/recipe_world"
 WORLD_EPISODES = 720
 # Longest row each layout needs on this world, prompt + chain + 7 action tokens (measured: ECoT
 # rows p95 183, max 201 tokens; naive rows max 108); rows past it would be dropped with a warning.
-MAX_TOKENS = {"ecot": 224, "naive": 144, "baseline": 128}
+MAX_TOKENS = {"ecot": 272, "naive": 144, "baseline": 128}
 
 
 def _paper_config(row: str):
