@@ -1,12 +1,13 @@
 """The closed-loop evidence recipe (docs/results.md section 1): the paper's three rows, ECoT, the
 naive-CoT ablation and the no-reasoning OpenVLA baseline, on the same synthetic world, model,
-steps and optimiser, each sized to train on a 2-core CPU in well under 45 minutes of the machine.
+steps and optimiser, each sized to train on a 2-core CPU in at most 45 minutes (measured in
+session 3: ECoT 45 min wall / 60 CPU-min beside an evaluation, the baseline 32 min).
 
     python train.py --config=configs/closed_loop_recipe.py:ecot     --workdir=runs/recipe_ecot
     python train.py --config=configs/closed_loop_recipe.py:naive    --workdir=runs/recipe_naive
     python train.py --config=configs/closed_loop_recipe.py:baseline --workdir=runs/recipe_baseline
     python eval.py --closed_loop --checkpoint=runs/recipe_ecot --suites=all --view=both \\
-        --episodes=50 --dtype=float32 --max_new_tokens=320 --out=runs/recipe_ecot/closed_loop
+        --episodes=50 --reasoning=speculative --out=runs/recipe_ecot/closed_loop
 
 The first run generates the world (`data/recipe_world`: 720 Bridge episodes, ~5 CPU-minutes);
 the others reuse it. Each row is the `:tiny` variant of its paper config (`bridge_ecot.py`,
