@@ -49,6 +49,8 @@ STEP_METRES = 0.03       # full per-axis translation per step (Bridge-like 25-45
 QUANTUM_METRES = 0.01    # the quantum of the last steps before an axis reaches its goal
 STEP_RADIANS = 0.15
 QUANTUM_RADIANS = 0.05
+# A full step stays inside the env's per-step limits, so the recorded action is the motion.
+assert STEP_METRES <= MAX_STEP and STEP_RADIANS <= MAX_TURN
 PHASES = ("wait", "approach", "descend", "grasp", "lift", "carry", "lower", "release",
           "retreat", "done")
 _REACHED = 1e-6
