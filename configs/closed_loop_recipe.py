@@ -7,7 +7,7 @@ session 3: ECoT 45 min wall / 60 CPU-min beside an evaluation, the baseline 32 m
     python train.py --config=configs/closed_loop_recipe.py:naive    --workdir=runs/recipe_naive
     python train.py --config=configs/closed_loop_recipe.py:baseline --workdir=runs/recipe_baseline
     python eval.py --closed_loop --checkpoint=runs/recipe_ecot --suites=all --view=both \\
-        --episodes=50 --reasoning=speculative --out=runs/recipe_ecot/closed_loop
+        --episodes=50 --out=runs/recipe_ecot/closed_loop
 
 The first run generates the world (`data/recipe_world`: 720 Bridge episodes, ~5 CPU-minutes);
 the others reuse it. Each row is the `:tiny` variant of its paper config (`bridge_ecot.py`,
