@@ -255,3 +255,33 @@ def test_expert_replans_from_the_current_state(perturbation):
                 perturbed = True
             advance(state, action)
         assert perturbed and phase == "done" and env.success(), (seed, task.instruction)
+
+
+def test_closed_loop_records_grasps_and_the_closest_approach():
+    """Episodes that fail still say how far they got: the expert holds its target and reaches
+    it; a policy that never moves neither grasps nor comes closer than where it started."""
+    from ecot_jax.client.protocols import PolicyAct
+    from ecot_jax.eval.closed_loop import EpisodeSpec, run_closed_loop
+
+    specs = [EpisodeSpec("in_distribution", "train", seed, suite_task("in_distribution", seed)) for seed in (0, 1)]
+    make_env = lambda view: TabletopEnv(view=view, render=False, max_steps=12)  # noqa: E731
+
+    class Still:
+        def reset(self, slots):
+            pass
+
+        def act(self, slots, observations):
+            return [PolicyAct(action=np.array([0, 0, 0, 0, 0, 0, 1.0], np.float32), chain_text="", action_valid=True)
+                    for _ in slots]
+
+    still = run_closed_loop(specs, make_env, lambda envs: Still(), batch=2, gif_episodes=0, progress=False)
+    expert = run_closed_loop(specs, lambda view: TabletopEnv(view=view, render=False), ExpertBatchPolicy, batch=2,
+                             gif_episodes=0, progress=False)
+    for seed, record in zip((0, 1), still.records):
+        env = make_env("train")
+        env.reset(seed, suite_task("in_distribution", seed))
+        assert not record.grasped_target and record.min_target_distance == pytest.approx(env.target_distance())
+    assert all(r.success and r.grasped_target and r.min_target_distance < 0.01 for r in expert.records)
+    summary = expert.summaries["in_distribution"]["train"]
+    assert summary["grasp_rate"] == 1.0 and summary["median_min_target_distance_m"] < 0.01
+    assert still.summaries["in_distribution"]["train"]["grasp_rate"] == 0.0

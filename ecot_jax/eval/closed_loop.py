@@ -59,6 +59,9 @@ class EpisodeRecord:
     tokens: int = 0             # tokens the policy generated over the episode
     policy_s: float = 0.0       # this episode's share of the wall time inside policy.act
     gif: str | None = None      # path relative to the output directory
+    # Progress, from the env's info where it reports them (TabletopEnv does; adapters may not):
+    grasped_target: bool = False             # the target was held at some step
+    min_target_distance: float | None = None  # closest gripper-to-target distance (m)
 
 
 @dataclasses.dataclass
@@ -201,6 +204,11 @@ def _run_view(specs, queue: deque, envs, policy, records, gif_indices, out_dir, 
             record.invalid_actions += int(not usable)
             record.tokens += int(act.tokens)
             record.policy_s += elapsed / len(slots)
+            record.grasped_target |= bool(info.get("target_held", False))
+            if info.get("target_distance") is not None:
+                distance = float(info["target_distance"])
+                record.min_target_distance = distance if record.min_target_distance is None else \
+                    min(record.min_target_distance, distance)
             if done or (max_steps is not None and record.steps >= max_steps):
                 record.success = bool(info.get("success", False))
                 record.reason = str(info.get("reason", "unknown")) if done else "timeout"

@@ -12,6 +12,8 @@ import collections
 import math
 from typing import Iterable, Mapping, Sequence
 
+import numpy as np
+
 Z_95 = 1.959963984540054  # the standard normal's 97.5% quantile
 
 
@@ -44,7 +46,15 @@ def summarize(records: Sequence[Mapping]) -> dict:
         "invalid_action_rate": sum(int(r["invalid_actions"]) for r in records) / steps if steps else 0.0,
         "tokens_per_step": sum(int(r["tokens"]) for r in records) / steps if steps else 0.0,
         "policy_steps_per_s": steps / policy_s if policy_s > 0 else None,
+        # Progress in episodes that fail (None where the env reports no distances).
+        "grasp_rate": sum(bool(r.get("grasped_target", False)) for r in records) / n if n else 0.0,
+        "median_min_target_distance_m": _median(r.get("min_target_distance") for r in records),
     }
+
+
+def _median(values) -> float | None:
+    known = sorted(float(v) for v in values if v is not None)
+    return None if not known else float(np.median(known))
 
 
 def summaries(records: Iterable[Mapping]) -> dict[str, dict[str, dict]]:

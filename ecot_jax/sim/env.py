@@ -143,9 +143,18 @@ class TabletopEnv:
             return "dropped"
         return None
 
+    def target_distance(self) -> float:
+        """Metres from the gripper's tool centre to the target object's centre (progress even in
+        episodes that time out)."""
+        target = self.state.objects[self.task.target_index]
+        centre = np.asarray(target.position) + np.array([0.0, 0.0, target.height / 2])
+        return float(np.linalg.norm(self.state.pose[:3] - centre))
+
     def _info(self, events: list[str], reason: str | None) -> dict:
         held = None if self.state.held is None else self.state.objects[self.state.held].phrase
-        info = {"success": self.success(), "step": self.state.steps, "events": events, "held": held}
+        info = {"success": self.success(), "step": self.state.steps, "events": events, "held": held,
+                "target_held": self.state.held == self.task.target_index,
+                "target_distance": self.target_distance()}
         if reason is not None:
             info["reason"] = reason
         return info
