@@ -53,7 +53,7 @@ def summarize(records: Sequence[Mapping]) -> dict:
 
 
 def _median(values) -> float | None:
-    known = sorted(float(v) for v in values if v is not None)
+    known = [float(v) for v in values if v is not None]
     return None if not known else float(np.median(known))
 
 
