@@ -146,7 +146,8 @@ def test_image_reliance_is_zero_when_the_projector_sees_nothing(world_and_checkp
     episodes = list(held_out_episodes(world, stats, dataset="bridge_orig", num_episodes=2,
                                       chain_layout=meta.chain_layout, image_size=generator.image_size))
     frames = [f for e in episodes for f in e.frames][:6]
-    result = image_reliance(generator, frames, max_len=256, batch_size=4)
+    batcher = meta.token_batcher(generator.tokenizer, 256)
+    result = image_reliance(generator, frames, batcher, batch_size=4)
     assert result["frames"] == 6 and "ACTION" in result["accuracy"]
     for kind, acc in result["accuracy"].items():
         assert 0.0 <= acc <= 1.0
@@ -155,7 +156,7 @@ def test_image_reliance_is_zero_when_the_projector_sees_nothing(world_and_checkp
     params = jax.tree_util.tree_map(lambda x: x, generator.sampler.params)
     params["projector"] = jax.tree_util.tree_map(lambda x: x * 0, params["projector"])
     generator.sampler.params = params
-    blind = image_reliance(generator, frames, max_len=256, batch_size=4)
+    blind = image_reliance(generator, frames, batcher, batch_size=4)
     assert set(blind["image_reliance"]) == set(result["image_reliance"])
     assert all(value == 0.0 for value in blind["image_reliance"].values())
-    assert image_reliance(generator, frames[:1])["image_reliance"] == {}
+    assert image_reliance(generator, frames[:1], batcher)["image_reliance"] == {}

@@ -24,56 +24,63 @@ import numpy as np
 from ecot_jax.text.kinds import TokenKind
 
 
-def _kind_name(kind: int) -> str:
-    return TokenKind(kind).name
-
-
-def teacher_forced_hits(model, params, batch, images: np.ndarray) -> dict[str, tuple[int, int]]:
+def teacher_forced_hits(text_logits, params, batch, images: np.ndarray) -> dict[str, tuple[int, int]]:
     """`{kind name: (correct, scored)}` of greedy next-token predictions at the supervised slots
-    of `batch` (a `TokenBatch`) with `images` uint8[B, H, W, 3]."""
-    import jax.numpy as jnp
+    of `batch` (a `TokenBatch`) with `images` uint8[B, H, W, 3]; `text_logits(params, tokens,
+    images, token_mask) -> f32[B, T, V]` (`jitted_text_logits`)."""
+    from ecot_jax.training.loss import shifted_targets
 
-    from ecot_jax.models.vla import VLA
-
-    logits = model.apply({"params": params}, jnp.asarray(batch.tokens), jnp.asarray(images),
-                         jnp.ones((len(images),), bool), jnp.asarray(batch.token_mask), method=VLA.text_logits)
-    predicted = np.asarray(jnp.argmax(logits[:, :-1], axis=-1))
-    targets, scored = batch.tokens[:, 1:], batch.loss_mask[:, 1:]
+    logits = text_logits(params, batch.tokens, images, batch.token_mask)
+    targets = shifted_targets(logits, batch.tokens, batch.loss_mask)
+    correct, scored = np.asarray(targets.correct), np.asarray(targets.mask)
     kinds = batch.kinds[:, 1:]
     hits = {}
     for kind in np.unique(kinds[scored]):
         where = scored & (kinds == kind)
-        hits[_kind_name(int(kind))] = (int((predicted == targets)[where].sum()), int(where.sum()))
+        hits[TokenKind(int(kind)).name] = (int(correct[where].sum()), int(where.sum()))
     return hits
 
 
-def image_reliance(generator, frames: Sequence, *, max_len: int = 512, batch_size: int = 8) -> dict:
+def jitted_text_logits(model):
+    """`model`'s teacher-forced text logits as one compiled function of (params, tokens, images,
+    token_mask), every row with its image."""
+    import jax
+    import jax.numpy as jnp
+
+    from ecot_jax.models.vla import VLA
+
+    def text_logits(params, tokens, images, token_mask):
+        return model.apply({"params": params}, tokens, images, jnp.ones((images.shape[0],), bool), token_mask,
+                           method=VLA.text_logits)
+
+    return jax.jit(text_logits)
+
+
+def image_reliance(generator, frames: Sequence, batcher, *, batch_size: int = 8) -> dict:
     """Teacher-forced accuracy per token kind with own and with other frames' images.
 
-    `generator`: a `ChainGenerator` (its sampler's model and params, its batcher); `frames`:
-    `EvalFrame`s (model_image, instruction, chain, normalized_action); `max_len`: the row
-    length (the training run's; longer chains lose tags from the end, as in training). Returns
-    `{"frames", "accuracy": {kind: acc}, "accuracy_other_image": {kind: acc},
-    "image_reliance": {kind: acc - acc_other}}`; empty dicts for fewer than two frames.
+    `generator`: a `ChainGenerator` (its sampler's model and params); `frames`: `EvalFrame`s
+    (model_image, instruction, chain, normalized_action); `batcher`: the checkpoint's
+    `TokenBatcher` at the training row length (`CheckpointMeta.token_batcher`; longer chains lose
+    tags from the end, as in training). Returns `{"frames", "accuracy": {kind: acc},
+    "accuracy_other_image": {kind: acc}, "image_reliance": {kind: acc - acc_other}}`; empty dicts
+    for fewer than two frames.
     """
     frames = list(frames)
     result = {"frames": len(frames), "accuracy": {}, "accuracy_other_image": {}, "image_reliance": {}}
     if len(frames) < 2:
         return result
-    from ecot_jax.text.batches import TokenBatcher
-
-    model, params = generator.sampler.model, generator.sampler.params
-    batcher = TokenBatcher(generator.tokenizer, max_len, generator.batcher.prompt_style, generator.action_tokenizer,
-                           action_tag=generator.reasoning)
+    text_logits, params = jitted_text_logits(generator.sampler.model), generator.sampler.params
     images = np.stack([f.model_image for f in frames])
     others = np.roll(images, len(frames) // 2, axis=0)
     totals: dict[str, dict[str, list[int]]] = {"own": {}, "other": {}}
     for start in range(0, len(frames), batch_size):
         chunk = frames[start:start + batch_size]
-        action_ids = np.stack([generator.action_tokenizer.encode(f.normalized_action) for f in chunk])
+        action_ids = np.stack([batcher.action_tokenizer.encode(f.normalized_action) for f in chunk])
         batch = batcher.robot([f.instruction for f in chunk], [f.chain or "" for f in chunk], action_ids)
         for name, pictures in (("own", images), ("other", others)):
-            for kind, (correct, scored) in teacher_forced_hits(model, params, batch, pictures[start:start + len(chunk)]).items():
+            hits = teacher_forced_hits(text_logits, params, batch, pictures[start:start + len(chunk)])
+            for kind, (correct, scored) in hits.items():
                 total = totals[name].setdefault(kind, [0, 0])
                 total[0] += correct
                 total[1] += scored

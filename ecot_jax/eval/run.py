@@ -103,7 +103,7 @@ def evaluate(settings: EvalSettings) -> dict:
     accumulator.generation_s = runner.generation_s
     metrics = accumulator.summary()
     metrics["image_reliance"] = image_reliance(generator, [f for e in episodes for f in e.frames],
-                                               max_len=meta.training_row_tokens or 512)
+                                               meta.token_batcher(tokenizer, meta.training_row_tokens or 512))
     report = {
         "checkpoint": str(settings.checkpoint), "source": meta.source.description, "step": meta.step,
         "data_root": str(data_root), "dataset": settings.dataset, "unnorm_key": unnorm_key, "chain_layout": layout,
