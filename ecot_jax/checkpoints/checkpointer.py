@@ -31,48 +31,28 @@ import contextlib
 import json
 import logging
 import os
-import shutil
-import tempfile
 import time
 import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
 import jax
-import ml_dtypes
 import numpy as np
 import orbax.checkpoint as ocp
 
 from ecot_jax.checkpoints import data_state as data_state_lib
-from ecot_jax.checkpoints import integrity
+from ecot_jax.checkpoints import integrity, side_files
 from ecot_jax.checkpoints.integrity import CheckpointIntegrityError
 from ecot_jax.checkpoints.meta import CheckpointMeta
-from ecot_jax.fileio import atomic_path
+from ecot_jax.checkpoints.restore_targets import CheckpointMismatchError, cast, read_numpy_tree, stored_dtype_target
+from ecot_jax.checkpoints.side_files import EXTRAS_FILENAME, TOKENIZER_DIRNAME
 
-TOKENIZER_DIRNAME = "tokenizer"
-EXTRAS_FILENAME = "extras.npz"
-# npz cannot describe ml_dtypes (bfloat16 etc.): such arrays are stored as same-width unsigned ints,
-# with their real dtype names under this key.
-_EXTRAS_DTYPES_KEY = "__dtypes__.json"
-# Files a Hugging Face tokenizer directory may hold; copied verbatim.
-TOKENIZER_FILES = (
-    "tokenizer.json",
-    "tokenizer_config.json",
-    "special_tokens_map.json",
-    "added_tokens.json",
-    "tokenizer.model",
-    "chat_template.jinja",
-)
 _ITEMS = ("params", "opt_state", "meta", "checksums")
 _WARNED_UNVERIFIED: set[Path] = set()  # directories already warned about (once each)
 
 
 class CheckpointIntegrityWarning(UserWarning):
     """A step failed its integrity check and an older one is used, or a step has no checksums."""
-
-
-class CheckpointMismatchError(ValueError):
-    """The model being restored into has other param shapes than the checkpoint holds."""
 
 
 class Checkpointer:
@@ -200,7 +180,7 @@ class Checkpointer:
         casts = {}
         for name, target in targets.items():
             if target is not None and sums is not None:
-                targets[name], casts[name] = _stored_dtype_target(target, sums[name], f"{step_dir}/{name}")
+                targets[name], casts[name] = stored_dtype_target(target, sums[name], f"{step_dir}/{name}")
         items = {"meta": ocp.args.JsonRestore()}
         if params_target is not None:
             items["params"] = ocp.args.StandardRestore(targets["params"])
@@ -209,7 +189,7 @@ class Checkpointer:
         with _unreadable_as_integrity_error(step_dir):
             restored = dict(self._manager.restore(step, args=ocp.args.Composite(**items)))
             if params_target is None:  # host numpy arrays: readable on any device topology
-                restored["params"] = _read_numpy_tree(step_dir / "params")
+                restored["params"] = read_numpy_tree(step_dir / "params")
                 items["params"] = None
         out = {}
         for name in ("params", "opt_state"):
@@ -221,7 +201,7 @@ class Checkpointer:
                 if problems:
                     raise CheckpointIntegrityError(f"{step_dir}/{name} differs from the checksums written with it "
                                                    f"({len(problems)} arrays, e.g. {problems[0]})")
-                tree = _cast(tree, casts.get(name))
+                tree = cast(tree, casts.get(name))
             out[name] = tree
         return step, out["params"], out.get("opt_state"), dict(restored["meta"])
 
@@ -262,7 +242,7 @@ class Checkpointer:
         sums = self._read_checksums(step)
         casts = None
         if sums is not None:
-            target, casts = _stored_dtype_target(target, sums["params"], f"{step_dir}/params", subset=True)
+            target, casts = stored_dtype_target(target, sums["params"], f"{step_dir}/params", subset=True)
         restore_args = jax.tree.map(lambda x: ocp.RestoreArgs(restore_type=np.ndarray, dtype=x.dtype), target)
         with _unreadable_as_integrity_error(step_dir), ocp.PyTreeCheckpointer() as reader:
             tree = reader.restore(step_dir / "params",
@@ -272,7 +252,7 @@ class Checkpointer:
             problems = integrity.mismatches({k: sums["params"][k] for k in got}, got)
             if problems:
                 raise CheckpointIntegrityError(f"{step_dir}/params differs from the checksums written with it ({problems[0]})")
-        return _cast(tree, casts)
+        return cast(tree, casts)
 
     def quarantine(self, steps: list[int]) -> Path | None:
         """Moves `steps` (e.g. ones that failed their integrity check) into DIR/corrupt/ so a resumed
@@ -314,74 +294,27 @@ class Checkpointer:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    # ---------------------------------------------------------------- tokenizer
+    # ---------------------------------------------------------------- side files
     @property
     def tokenizer_dir(self) -> Path:
         return self.directory / TOKENIZER_DIRNAME
 
     def save_tokenizer(self, source: str | os.PathLike | Any) -> Path:
-        """Stores a tokenizer: a directory of Hugging Face tokenizer files, or a tokenizer object
-        with `save_pretrained`. Replaces any previous one atomically."""
-        staging = Path(tempfile.mkdtemp(prefix=".tokenizer-tmp-", dir=self.directory))
-        try:
-            if hasattr(source, "save_pretrained"):
-                source.save_pretrained(str(staging))
-            else:
-                source = Path(source)
-                found = [name for name in TOKENIZER_FILES if (source / name).is_file()]
-                if "tokenizer.json" not in found and "tokenizer.model" not in found:
-                    raise FileNotFoundError(f"no tokenizer in {source}: expected tokenizer.json or tokenizer.model "
-                                            f"(Hugging Face tokenizer files: {list(TOKENIZER_FILES)})")
-                for name in found:
-                    shutil.copy2(source / name, staging / name)
-            old = None
-            if self.tokenizer_dir.exists():
-                old = self.tokenizer_dir.with_name(f".tokenizer-old-{os.getpid()}")
-                os.replace(self.tokenizer_dir, old)
-            os.replace(staging, self.tokenizer_dir)
-            if old is not None:
-                shutil.rmtree(old)
-        finally:
-            if staging.exists():
-                shutil.rmtree(staging)
-        return self.tokenizer_dir
+        """Stores a tokenizer (`side_files.save_tokenizer`): a directory of Hugging Face tokenizer
+        files, or a tokenizer object with `save_pretrained`. Replaces any previous one atomically."""
+        return side_files.save_tokenizer(self.tokenizer_dir, source)
 
-    # ---------------------------------------------------------------- extras
     @property
     def extras_path(self) -> Path:
         return self.directory / EXTRAS_FILENAME
 
     def save_extras(self, extras: dict[str, np.ndarray]) -> Path:
-        """Writes `{name: array}` to extras.npz (temp file + rename), keeping every dtype bit-exact."""
-        arrays, dtypes = {}, {}
-        for name, array in extras.items():
-            array = np.asarray(array)
-            if array.dtype.kind == "V" or array.dtype.type in _ML_DTYPES:
-                dtypes[name] = array.dtype.name
-                array = array.view(f"u{array.dtype.itemsize}")
-            arrays[name] = array
-        arrays[_EXTRAS_DTYPES_KEY] = np.frombuffer(json.dumps(dtypes).encode(), np.uint8)
-        with atomic_path(self.extras_path) as tmp, open(tmp, "wb") as f:  # a file object: no ".npz" appended
-            np.savez(f, **arrays)
-        return self.extras_path
+        """Writes `{name: array}` to extras.npz atomically, keeping every dtype bit-exact."""
+        return side_files.save_extras(self.extras_path, extras)
 
     def load_extras(self) -> dict[str, np.ndarray]:
         """The saved extras, or {} when the directory has none (e.g. a model trained from scratch)."""
-        if not self.extras_path.exists():
-            return {}
-        with np.load(self.extras_path) as npz:
-            dtypes = json.loads(npz[_EXTRAS_DTYPES_KEY].tobytes().decode())
-            out = {}
-            for name in npz.files:
-                if name == _EXTRAS_DTYPES_KEY:
-                    continue
-                array = npz[name]
-                out[name] = array.view(np.dtype(dtypes[name])) if name in dtypes else array
-        return out
-
-
-_ML_DTYPES = {np.dtype(getattr(ml_dtypes, name)).type
-              for name in ("bfloat16", "float8_e4m3fn", "float8_e5m2", "int4", "uint4")}
+        return side_files.load_extras(self.extras_path)
 
 
 @contextlib.contextmanager
@@ -400,53 +333,6 @@ def _check_json(meta: dict) -> None:
         json.dumps(meta, allow_nan=True)
     except TypeError as error:
         raise TypeError(f"checkpoint meta must be JSON-serialisable (plain dicts, lists, numbers, strings): {error}") from error
-
-
-def _stored_dtype_target(target: Any, sums: dict[str, dict], where: str, subset: bool = False) -> tuple[Any, Any]:
-    """`target` with each leaf's dtype set to the stored one (so checksums can be verified), and the
-    requested dtypes to cast to afterwards. Raises CheckpointMismatchError on other shapes/paths."""
-    flat, treedef = jax.tree_util.tree_flatten_with_path(target)
-    names = [integrity.path_name(path) for path, _ in flat]
-    problems = []
-    unknown = [n for n in names if n not in sums]
-    if unknown:
-        problems.append(f"{len(unknown)} arrays the checkpoint lacks, e.g. {unknown[:3]}")
-    if not subset:
-        extra = sorted(set(sums) - set(names))
-        if extra:
-            problems.append(f"{len(extra)} stored arrays the model lacks, e.g. {extra[:3]}")
-    for name, (_, leaf) in zip(names, flat):
-        if name in sums and list(np.shape(leaf)) != sums[name]["shape"]:
-            problems.append(f"{name}: the model has shape {list(np.shape(leaf))}, the checkpoint {sums[name]['shape']}")
-    if problems:
-        shown = "; ".join(problems[:4]) + (f"; ... ({len(problems) - 4} more)" if len(problems) > 4 else "")
-        raise CheckpointMismatchError(f"{where} holds another model than the one restoring it: {shown}. "
-                                      "Restore it with the model config it was written with (see its meta)")
-    stored, requested = [], []
-    for name, (_, leaf) in zip(names, flat):
-        dtype = np.dtype(sums[name]["dtype"]) if sums[name]["dtype"] in _DTYPE_NAMES else np.dtype(leaf.dtype)
-        requested.append(np.dtype(leaf.dtype))
-        sharding = getattr(leaf, "sharding", None)
-        stored.append(jax.ShapeDtypeStruct(np.shape(leaf), dtype, sharding=sharding))
-    return jax.tree_util.tree_unflatten(treedef, stored), jax.tree_util.tree_unflatten(treedef, requested)
-
-
-_DTYPE_NAMES = {np.dtype(t).name for t in (np.float32, np.float16, np.float64, np.int8, np.int16, np.int32, np.int64,
-                                           np.uint8, np.uint16, np.uint32, np.uint64, np.bool_, *_ML_DTYPES)}
-
-
-def _read_numpy_tree(path: Path) -> Any:
-    """A saved pytree as numpy arrays in its saved dtypes, whatever devices wrote it."""
-    with ocp.PyTreeCheckpointer() as reader:
-        tree = reader.metadata(path).item_metadata.tree
-        restore_args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree)
-        return reader.restore(path, args=ocp.args.PyTreeRestore(item=tree, restore_args=restore_args))
-
-
-def _cast(tree: Any, dtypes: Any) -> Any:
-    if dtypes is None:
-        return tree
-    return jax.tree.map(lambda x, d: x if x.dtype == d else x.astype(d), tree, dtypes)
 
 
 @contextlib.contextmanager

@@ -31,7 +31,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from ecot_jax.checkpoints.checkpointer import TOKENIZER_FILES
+from ecot_jax.checkpoints.side_files import TOKENIZER_FILES
 from ecot_jax.convert.hf_config import UnsupportedConfigError, hf_config_from_vla, vla_config_from_hf
 from ecot_jax.convert.keymap import checkpoint_tensor_shapes, hf_tensors_from_params, unused_tower_tensors
 from ecot_jax.convert.safetensors_io import write_sharded
