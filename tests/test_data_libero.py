@@ -207,7 +207,7 @@ def test_malformed_libero_steps_are_skipped_with_their_reason_and_layouts_do_not
 def test_libero_config_reads_the_release_folder():
     import importlib.util
 
-    from ecot_jax.data.loader import entry_reasoning_json
+    from ecot_jax.data.sources import entry_reasoning_json
     from ecot_jax.training.config_validation import validate_config
 
     spec = importlib.util.spec_from_file_location("libero_ecot", "configs/libero_ecot.py")

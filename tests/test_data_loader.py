@@ -294,10 +294,12 @@ def world_batcher(world):
 
 def test_end_to_end_global_batches_on_an_8_device_mesh_and_deterministic(world, world_batcher, monkeypatch):
     """Two loaders with the same seed: one on a 2x4 mesh, one read on the host, same batches."""
-    monkeypatch.setattr(loader_lib, "_SOURCES", {})
+    from ecot_jax.data import sources
+
+    monkeypatch.setattr(sources, "_SOURCES", {})
     parsed = []
-    real_load_llava = loader_lib.load_llava
-    monkeypatch.setattr(loader_lib, "load_llava", lambda *a: parsed.append(a) or real_load_llava(*a))
+    real_load_llava = sources.load_llava
+    monkeypatch.setattr(sources, "load_llava", lambda *a: parsed.append(a) or real_load_llava(*a))
     mesh = jax.sharding.Mesh(np.asarray(jax.devices()).reshape(2, 4), ("data", "fsdp"))
     config = world_config(world, image_augmentation=True)
     loader = loader_lib.make_loader(config, world_batcher, mesh, seed=0)

@@ -11,11 +11,8 @@ contributes `1 / process_count` of both, its robot rows first::
     loader.dataset_names                                    # ("bridge_ecot", "fractal...", ...)
     loader.counters.frames_per_dataset                      # Counter({"bridge_ecot": 4096, ...})
 
-Reasoning is joined on the host on the frame's raw RLDS step (see `reasoning.py`) and turned into
-the chain string by `ecot_jax.text.chains.build_chain`; frames without reasoning, and every frame
-of a dataset without it, become action-only examples (chain ""). Reasoning dropout draws each
-tag independently per example, seeded by (seed, process, batch, row), so a run is reproducible
-and an example gets fresh dropout each epoch.
+The rows themselves (reasoning join, chains, tokens) are `host_batcher.HostBatcher`'s; the
+reasoning JSONs and LLaVA rows are found and cached by `sources.py`.
 
 The stream's position (tf.data's iterator checkpoint of both streams, see `host_stream.py`) can be
 saved between batches and restored into a fresh loader: `Loader.save_data_state` /
@@ -25,11 +22,10 @@ saved between batches and restored into a fresh loader: `Loader.save_data_state`
 from __future__ import annotations
 
 import collections
-import dataclasses
 import os
 import queue
 import threading
-from typing import Iterator, Mapping
+from typing import Iterator
 
 import jax
 import numpy as np
@@ -37,150 +33,19 @@ import tensorflow as tf
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ecot_jax.data import mixtures
+from ecot_jax.data.host_batcher import HostBatcher, LoaderCounters
 from ecot_jax.data.host_stream import HostStream
-from ecot_jax.data.reasoning import ReasoningLookup, load_reasoning
-from ecot_jax.data.vlm import VLMSource, load_llava
+from ecot_jax.data.sources import cache_dir, reasoning_lookups, verify_reasoning_joins, vlm_source
 
 BATCH_AXES = ("data", "fsdp")
 PREFETCH_BATCHES = 2
 DEFAULT_RAM_BUDGET_GB = 8.0
 
 
-@dataclasses.dataclass
-class LoaderCounters:
-    """Running totals over the batches this host has produced (prefetched ones included)."""
-    frames_per_dataset: collections.Counter = dataclasses.field(default_factory=collections.Counter)
-    robot_rows: int = 0
-    vlm_rows: int = 0
-    chains_present: int = 0          # robot rows with a non-empty reasoning chain
-    reasoning_rows: int = 0          # robot rows from a dataset that carries reasoning
-    truncations: int = 0             # chains the batcher had to cut to fit max_tokens
-    vlm_truncations: int = 0         # conversations cut at max_tokens
-    dropped: int = 0                 # rows the batcher could not fit at all
-    vlm_bad_images: int = 0          # vision-language rows skipped: their image cannot be decoded
-    batches: int = 0
-
-
 def resolve_tfds_dir(root: str) -> str:
     """The synthetic world keeps its builds in `root/tfds/`; a real root is the TFDS dir itself."""
     nested = os.path.join(root, "tfds")
     return nested if os.path.isdir(nested) else root
-
-
-def cache_dir(data_config) -> str:
-    return data_config.get("cache_dir", "") or os.path.join(data_config.root, ".ecot_cache")
-
-
-class HostBatcher:
-    """Numpy robot frames + VLM rows -> one host's section-3 batch (numpy)."""
-
-    def __init__(self, data_config, batcher, mixture: mixtures.Mixture,
-                 reasoning: ReasoningLookup | Mapping[str, ReasoningLookup] | None, vlm: VLMSource | None,
-                 seed: int):
-        """`reasoning`: one lookup for every reasoning entry, or one per entry name."""
-        from ecot_jax.text import chains  # the text layer; imported late so data/ stays light
-
-        self._chains = chains
-        self.config = data_config
-        self.batcher = batcher
-        self.mixture = mixture
-        if isinstance(reasoning, Mapping):
-            self.reasoning_by_entry = dict(reasoning)
-        else:
-            self.reasoning_by_entry = {entry.name: reasoning for entry in mixture.entries
-                                       if entry.reasoning and reasoning is not None}
-        self.vlm = vlm
-        self.seed = seed
-        self.counters = LoaderCounters()
-        self.window = int(data_config.get("action_window", 1))
-        self.layout = data_config.get("chain_layout", "released")
-        self.dropout = float(data_config.get("reasoning_dropout", 0.0))
-        if not 0.0 <= self.dropout <= 1.0:  # else it would only fail at the first chain
-            raise ValueError(f"config.data.reasoning_dropout must be in [0, 1], got {self.dropout}")
-        chains.get_layout(self.layout)  # an unknown layout fails here, before any data is read
-        # "raw_step" (right) or "reference": the reference's index after dropped frames, which
-        # hands bridge_orig frames the reasoning of the step before (REFERENCE 5).
-        self.join_key = data_config.get("reasoning_join", "raw_step")
-        if self.join_key not in ("raw_step", "reference"):
-            raise ValueError(f"config.data.reasoning_join must be 'raw_step' or 'reference', "
-                             f"got {self.join_key!r}")
-
-    def chain_for(self, frame: dict, dataset_id: int, example_key: tuple) -> str:
-        entry = self.mixture.entries[dataset_id]
-        lookup = self.reasoning_by_entry.get(entry.name) if entry.reasoning else None
-        if lookup is None:
-            return ""
-        step = int(frame["raw_step"] if self.join_key == "raw_step" else frame["timestep"])
-        step_reasoning, features = lookup.step(frame["file_path"], frame["episode_id"], step)
-        if step_reasoning is None:
-            return ""
-        drop = self._chains.sample_dropped_tags(self.dropout, self.seed, example_key, self.layout)
-        return self._chains.build_chain(step_reasoning, features, step, layout=self.layout,
-                                        drop_tags=drop)
-
-    def __call__(self, robot: dict | None, vlm: dict | None) -> dict[str, np.ndarray]:
-        """`robot`: batched frames (numpy); `vlm`: batched VLM elements (numpy)."""
-        parts = []
-        batch_index = self.counters.batches
-        if robot is not None:
-            parts.append(self._robot_part(robot, batch_index))
-        if vlm is not None:
-            parts.append(self._vlm_part(vlm))
-        self.counters.batches += 1
-        return {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
-
-    def _robot_part(self, robot: dict, batch_index: int) -> dict[str, np.ndarray]:
-        dataset_ids = robot["dataset_id"].astype(np.int32)
-        rows = len(dataset_ids)
-        instructions = [text.decode("utf-8") for text in robot["language_instruction"]]
-        chains = []
-        for row in range(rows):
-            frame = {key: robot[key][row] for key in ("raw_step", "timestep", "file_path", "episode_id")}
-            example_key = (jax.process_index(), batch_index, row)
-            chains.append(self.chain_for(frame, int(dataset_ids[row]), example_key))
-        # The current action and the future ones; the past window is context, not a target.
-        actions = robot["action"][:, self.window - 1:, :].astype(np.float32)
-        action_ids = np.asarray(self.batcher.action_tokenizer.encode(actions)).reshape(rows, -1)
-        tokens = self.batcher.robot(instructions, chains, action_ids)
-        counters = self.counters
-        counters.robot_rows += rows
-        counters.chains_present += sum(bool(chain) for chain in chains)
-        counters.reasoning_rows += sum(self.mixture.names[i] in self.reasoning_by_entry for i in dataset_ids)
-        counters.truncations += int(tokens.num_truncated_chains)
-        counters.dropped += int(tokens.num_dropped)
-        counters.frames_per_dataset.update(self.mixture.names[i] for i in dataset_ids)
-        return _rows(tokens, robot["image"], np.ones(rows, bool), actions, np.ones(rows, bool),
-                     dataset_ids)
-
-    def _vlm_part(self, vlm: dict) -> dict[str, np.ndarray]:
-        self.vlm.check_bad_images()  # corrupt image files were skipped; too many is an error
-        examples = [self.vlm.examples[int(index)] for index in vlm["index"]]
-        tokens = self.batcher.vlm([list(example.turns) for example in examples])
-        rows = len(examples)
-        self.counters.vlm_rows += rows
-        self.counters.vlm_bad_images = len(self.vlm.bad_images)
-        self.counters.vlm_truncations += int(tokens.num_truncated_conversations)
-        self.counters.dropped += int(tokens.num_dropped)
-        actions = np.zeros((rows, self._action_horizon(), 7), np.float32)
-        return _rows(tokens, vlm["image"], vlm["has_image"].astype(bool), actions,
-                     np.zeros(rows, bool), np.full(rows, -1, np.int32))
-
-    def _action_horizon(self) -> int:
-        return 1 + int(self.config.get("future_action_horizon", 0))
-
-
-def _rows(tokens, images, has_image, actions, is_robot, dataset_id) -> dict[str, np.ndarray]:
-    return {
-        "images": np.asarray(images, np.uint8),
-        "has_image": has_image,
-        "tokens": np.asarray(tokens.tokens, np.int32),
-        "token_mask": np.asarray(tokens.token_mask, bool),
-        "loss_mask": np.asarray(tokens.loss_mask, bool),
-        "kinds": np.asarray(tokens.kinds, np.int8),
-        "actions": actions,
-        "is_robot": is_robot,
-        "dataset_id": dataset_id,
-    }
 
 
 class Loader:
@@ -312,86 +177,6 @@ class Loader:
         self.close()
 
 
-# The trainer reopens the stream at every restart point (each checkpoint by default). Parsing
-# llava_v1_5_mix665k.json and checking its 665k image paths each time would cost minutes and
-# gigabytes, so the sources are kept per process, keyed by the file's identity (a changed file
-# is read again).
-_SOURCES: dict[tuple, object] = {}
-
-
-def _file_identity(path: str) -> tuple:
-    try:
-        stat = os.stat(path)
-    except OSError:
-        return (os.path.abspath(path),)  # missing: the loader below raises its clear error
-    return (os.path.abspath(path), stat.st_size, stat.st_mtime_ns)
-
-
-def _vlm_source(json_path: str, image_root: str) -> VLMSource:
-    key = ("vlm", _file_identity(json_path), os.path.abspath(image_root))
-    if key not in _SOURCES:
-        _SOURCES[key] = load_llava(json_path, image_root)
-    return _SOURCES[key]
-
-
-def _reasoning_lookup(json_path: str, directory: str) -> ReasoningLookup:
-    key = ("reasoning", _file_identity(json_path), os.path.abspath(directory))
-    if key not in _SOURCES:
-        _SOURCES[key] = load_reasoning(json_path, directory)
-    return _SOURCES[key]
-
-
-def entry_reasoning_json(entry: mixtures.MixtureEntry, data_config) -> str:
-    """The reasoning JSON of one reasoning entry: its own file (relative paths under
-    `config.data.root`), else `config.data.reasoning_json` (the Bridge-ECoT default)."""
-    if entry.reasoning_json:
-        path = os.path.expanduser(entry.reasoning_json)
-        return path if os.path.isabs(path) else os.path.join(data_config.root, path)
-    if not data_config.get("reasoning_json", ""):
-        raise ValueError(f"mixture entry {entry.name!r} carries reasoning but names no file, and "
-                         "config.data.reasoning_json is empty: set it (or the entry's reasoning_json)")
-    return data_config.reasoning_json
-
-
-def reasoning_lookups(mixture: mixtures.Mixture, data_config) -> dict[str, ReasoningLookup]:
-    """`{entry name: lookup}` of every reasoning entry; entries sharing a file share its lookup."""
-    lookups = {}
-    for entry in mixture.entries:
-        if not entry.reasoning:
-            continue
-        path = entry_reasoning_json(entry, data_config)
-        if entry.reasoning_json and not os.path.isfile(path):
-            raise FileNotFoundError(
-                f"mixture {mixture.name!r} entry {entry.name!r} reads its reasoning from {entry.reasoning_json!r}, "
-                f"but {path!r} does not exist (relative paths are under config.data.root = {data_config.root!r})")
-        lookups[entry.name] = _reasoning_lookup(path, cache_dir(data_config))
-    for lookup in {id(lookup): lookup for lookup in lookups.values()}.values():
-        users = [name for name, other in lookups.items() if other is lookup]
-        print(f"reasoning for {', '.join(users)}: {lookup.summary()}", flush=True)
-    return lookups
-
-
-def verify_reasoning_joins(mixture: mixtures.Mixture, lookups: Mapping[str, ReasoningLookup], tfds_dir: str,
-                           probe_episodes: int | None = None) -> None:
-    """Fails fast when a reasoning entry's first episodes match no key of its JSON
-    (`reasoning_join`); a build that is not there is left to the robot pipeline's own error."""
-    from ecot_jax.data import reasoning_join, rlds
-    from ecot_jax.data.oxe.specs import get_dataset_spec
-
-    for entry in mixture.entries:
-        if entry.name not in lookups:
-            continue
-        spec = get_dataset_spec(entry.rlds_name)
-        try:
-            builder = rlds.open_builder(entry.rlds_name, tfds_dir)
-        except FileNotFoundError:
-            continue
-        with rlds.naming_corrupt_files([builder]):
-            keys = rlds.episode_join_keys(builder, spec, probe_episodes or reasoning_join.PROBE_EPISODES)
-        reasoning_join.check_reasoning_join(lookups[entry.name], keys, entry=entry.name, dataset=entry.rlds_name,
-                                            episode_id_key=spec.episode_id_key)
-
-
 def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = True) -> Loader:
     """Builds the whole pipeline of `config.data` (docs/interfaces.md section 4)."""
     mixture = mixtures.get_mixture(data_config.mixture)
@@ -416,14 +201,14 @@ def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = Tr
     vlm_options = mixtures.pipeline_options(max(1, vlm_threads), int(ram_budget * (1 - robot_share)))
 
     # The quick inputs first: a wrong path fails before the robot statistics (hours on first use).
-    vlm_source, vlm_ds = None, None
+    vlm, vlm_ds = None, None
     if vlm_rows:
         if not data_config.get("vlm_json", ""):
             raise ValueError(f"robot_fraction {data_config.robot_fraction} < 1 asks for vision-language "
                              "rows but config.data.vlm_json is empty (set it, or robot_fraction=1.0)")
-        vlm_source = _vlm_source(data_config.vlm_json, data_config.get("vlm_image_root", ""))
-        print(vlm_source.summary(), flush=True)
-        vlm_ds = vlm_source.dataset(seed=seed, train=train, shard_index=jax.process_index(),
+        vlm = vlm_source(data_config.vlm_json, data_config.get("vlm_image_root", ""))
+        print(vlm.summary(), flush=True)
+        vlm_ds = vlm.dataset(seed=seed, train=train, shard_index=jax.process_index(),
                                     num_shards=jax.process_count(), num_parallel_calls=vlm_threads)
         vlm_ds = vlm_ds.batch(vlm_rows, drop_remainder=True)
 
@@ -431,7 +216,7 @@ def make_loader(data_config, batcher, mesh: Mesh, *, seed: int, train: bool = Tr
     verify_reasoning_joins(mixture, reasoning, resolve_tfds_dir(data_config.root))
 
     # Checks chain_layout / reasoning_join now, before the robot pipeline is built.
-    host_batcher = HostBatcher(data_config, batcher, mixture, reasoning, vlm_source, seed)
+    host_batcher = HostBatcher(data_config, batcher, mixture, reasoning, vlm, seed)
 
     robot_ds, statistics, shares = None, {}, {}
     if robot_rows:
