@@ -152,6 +152,10 @@ def test_image_reliance_is_zero_when_the_projector_sees_nothing(world_and_checkp
     for kind, acc in result["accuracy"].items():
         assert 0.0 <= acc <= 1.0
         assert result["image_reliance"][kind] == pytest.approx(acc - result["accuracy_other_image"][kind])
+        assert result["loss"][kind] > 0 and result["loss_other_image"][kind] > 0
+        assert result["loss_increase"][kind] == pytest.approx(result["loss_other_image"][kind] - result["loss"][kind])
+    # the random model's patch tokens depend on the image: the other image changes the loss
+    assert any(abs(v) > 1e-6 for v in result["loss_increase"].values())
 
     params = jax.tree_util.tree_map(lambda x: x, generator.sampler.params)
     params["projector"] = jax.tree_util.tree_map(lambda x: x * 0, params["projector"])
@@ -159,4 +163,5 @@ def test_image_reliance_is_zero_when_the_projector_sees_nothing(world_and_checkp
     blind = image_reliance(generator, frames, batcher, batch_size=4)
     assert set(blind["image_reliance"]) == set(result["image_reliance"])
     assert all(value == 0.0 for value in blind["image_reliance"].values())
+    assert all(value == 0.0 for value in blind["loss_increase"].values())
     assert image_reliance(generator, frames[:1], batcher)["image_reliance"] == {}

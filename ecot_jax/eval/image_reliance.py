@@ -8,7 +8,11 @@ does. For every frame the training row (prompt, ground-truth chain, action token
 twice, once with its image and once with the image of a frame `len(frames) // 2` places away
 (another episode when frames come episode by episode). `image_reliance[kind]` is the drop in
 accuracy for that token kind: about 0 for a model that does not use the image, large for one
-whose boxes, gripper points or actions come from what it sees.
+whose boxes, gripper points or actions come from what it sees. Accuracy counts every token of a
+kind, and most tokens of a box or a gripper point (brackets, commas, a hundreds digit) follow
+from the text; `loss_increase[kind]` (nats per token: cross-entropy with the other image minus
+with its own) also moves when the image only sharpens the model's belief, so it shows the first
+signs of grounding before any argmax changes.
 
 >>> reliance = {"ACTION": 0.31, "GRIPPER_POSITION": 0.0}
 >>> sorted(k for k, v in reliance.items() if v > 0.05)
@@ -24,20 +28,20 @@ import numpy as np
 from ecot_jax.text.kinds import TokenKind
 
 
-def teacher_forced_hits(text_logits, params, batch, images: np.ndarray) -> dict[str, tuple[int, int]]:
-    """`{kind name: (correct, scored)}` of greedy next-token predictions at the supervised slots
-    of `batch` (a `TokenBatch`) with `images` uint8[B, H, W, 3]; `text_logits(params, tokens,
-    images, token_mask) -> f32[B, T, V]` (`jitted_text_logits`)."""
+def teacher_forced_hits(text_logits, params, batch, images: np.ndarray) -> dict[str, tuple[int, int, float]]:
+    """`{kind name: (correct, scored, summed cross-entropy)}` of greedy next-token predictions at
+    the supervised slots of `batch` (a `TokenBatch`) with `images` uint8[B, H, W, 3];
+    `text_logits(params, tokens, images, token_mask) -> f32[B, T, V]` (`jitted_text_logits`)."""
     from ecot_jax.training.loss import shifted_targets
 
     logits = text_logits(params, batch.tokens, images, batch.token_mask)
     targets = shifted_targets(logits, batch.tokens, batch.loss_mask)
-    correct, scored = np.asarray(targets.correct), np.asarray(targets.mask)
+    correct, scored, ce = np.asarray(targets.correct), np.asarray(targets.mask), np.asarray(targets.ce, np.float64)
     kinds = batch.kinds[:, 1:]
     hits = {}
     for kind in np.unique(kinds[scored]):
         where = scored & (kinds == kind)
-        hits[TokenKind(int(kind)).name] = (int(correct[where].sum()), int(where.sum()))
+        hits[TokenKind(int(kind)).name] = (int(correct[where].sum()), int(where.sum()), float(ce[where].sum()))
     return hits
 
 
@@ -63,30 +67,35 @@ def image_reliance(generator, frames: Sequence, batcher, *, batch_size: int = 8)
     (model_image, instruction, chain, normalized_action); `batcher`: the checkpoint's
     `TokenBatcher` at the training row length (`CheckpointMeta.token_batcher`; longer chains lose
     tags from the end, as in training). Returns `{"frames", "accuracy": {kind: acc},
-    "accuracy_other_image": {kind: acc}, "image_reliance": {kind: acc - acc_other}}`; empty dicts
-    for fewer than two frames.
+    "accuracy_other_image": {kind: acc}, "image_reliance": {kind: acc - acc_other}, "loss": {kind:
+    nats/token}, "loss_other_image", "loss_increase": {kind: loss_other - loss}}`; empty dicts for
+    fewer than two frames.
     """
     frames = list(frames)
-    result = {"frames": len(frames), "accuracy": {}, "accuracy_other_image": {}, "image_reliance": {}}
+    result = {"frames": len(frames), "accuracy": {}, "accuracy_other_image": {}, "image_reliance": {},
+              "loss": {}, "loss_other_image": {}, "loss_increase": {}}
     if len(frames) < 2:
         return result
     text_logits, params = jitted_text_logits(generator.sampler.model), generator.sampler.params
     images = np.stack([f.model_image for f in frames])
     others = np.roll(images, len(frames) // 2, axis=0)
-    totals: dict[str, dict[str, list[int]]] = {"own": {}, "other": {}}
+    totals: dict[str, dict[str, list[float]]] = {"own": {}, "other": {}}
     for start in range(0, len(frames), batch_size):
         chunk = frames[start:start + batch_size]
         action_ids = np.stack([batcher.action_tokenizer.encode(f.normalized_action) for f in chunk])
         batch = batcher.robot([f.instruction for f in chunk], [f.chain or "" for f in chunk], action_ids)
         for name, pictures in (("own", images), ("other", others)):
             hits = teacher_forced_hits(text_logits, params, batch, pictures[start:start + len(chunk)])
-            for kind, (correct, scored) in hits.items():
-                total = totals[name].setdefault(kind, [0, 0])
-                total[0] += correct
-                total[1] += scored
-    for kind, (correct, scored) in totals["own"].items():
-        other_correct, other_scored = totals["other"][kind]
+            for kind, counts in hits.items():
+                total = totals[name].setdefault(kind, [0, 0, 0.0])
+                for i, count in enumerate(counts):
+                    total[i] += count
+    for kind, (correct, scored, ce) in totals["own"].items():
+        other_correct, other_scored, other_ce = totals["other"][kind]
         result["accuracy"][kind] = correct / scored
         result["accuracy_other_image"][kind] = other_correct / other_scored
         result["image_reliance"][kind] = correct / scored - other_correct / other_scored
+        result["loss"][kind] = ce / scored
+        result["loss_other_image"][kind] = other_ce / other_scored
+        result["loss_increase"][kind] = other_ce / other_scored - ce / scored
     return result
