@@ -124,6 +124,9 @@ def test_eval_cli_end_to_end_on_a_random_checkpoint(world_and_checkpoint):
     assert len(metrics["action_l1_real_per_dim"]) == 7 and metrics["tokens_per_step"] <= 12
     assert report["unnorm_key"] == "bridge_orig" and report["per_episode"][0]["frames"] == metrics["frames"] > 5
     assert "MOVE:" in metrics["tag_exact_match"]  # the world's reasoning was joined
+    # 12 tokens cannot hold a chain: every frame failed, each counted once by what went wrong first
+    assert metrics["chain_parse_failure_rate"] == 1.0
+    assert sum(metrics["chain_first_problems"].values()) == metrics["frames"]
     gif = Image.open(out / "episode_000.gif")
     assert gif.n_frames == metrics["frames"]
     pngs = [name for name in report["images"] if name.endswith(".png")]

@@ -22,6 +22,7 @@ Definitions (free-running generation, not teacher forcing):
 from __future__ import annotations
 
 import collections
+import re
 from typing import Callable, Sequence
 
 import numpy as np
@@ -85,6 +86,24 @@ def chain_failed(parsed: ParsedChain, layout: str) -> bool:
     return bool(parsed.problems) or not expected.issubset(parsed.raw)
 
 
+def first_problem(parsed: ParsedChain, layout: str) -> str | None:
+    """What went wrong first in a chain, as a category that counts across frames (numbers and
+    quoted text removed), or None for a chain that parses.
+
+    >>> first_problem(parse_chain("TASK: a PLAN: b TASK: c"), "released")
+    'duplicate tag TASK: ignored'
+    >>> first_problem(parse_chain("TASK: a GRIPPER POSITION: [1, 2, 3]"), "released")
+    'GRIPPER POSITION: odd number of coordinates (N); last one ignored'
+    """
+    problems = list(parsed.problems)
+    missing = [t.value for t in get_layout(layout).tags if t not in parsed.raw]
+    if missing and not any(p.startswith("missing tags") for p in problems):
+        problems.append(f"missing tags: {missing}")
+    if not problems:
+        return None
+    return re.sub(r"\d+", "N", re.split(r": '|: \"", problems[0])[0])[:100]
+
+
 class EvalAccumulator:
     """Adds up per-frame metrics; `summary()` returns the JSON report's `metrics` section.
 
@@ -100,6 +119,7 @@ class EvalAccumulator:
         self.gripper_current: list[float] = []
         self.gripper_all: list[float] = []
         self.failures: list[bool] = []
+        self.first_problems: collections.Counter = collections.Counter()
         self.invalid_actions: list[bool] = []
         self.tokens: list[int] = []
         self.generation_s = 0.0
@@ -118,6 +138,8 @@ class EvalAccumulator:
         parsed, truth = generation.parsed, parse_chain(frame.chain)
         failed = chain_failed(parsed, self.layout)
         self.failures.append(failed)
+        if failed:
+            self.first_problems[first_problem(parsed, self.layout)] += 1
         for tag, content in truth.raw.items():
             predicted = parsed.raw.get(tag)
             self.tag_exact[tag.value].append(predicted == content)
@@ -161,6 +183,8 @@ class EvalAccumulator:
         if self.layout != "none":
             out.update({
                 "chain_parse_failure_rate": mean(self.failures),
+                # failed chains by what went wrong first, most frequent first
+                "chain_first_problems": dict(self.first_problems.most_common()),
                 "tag_exact_match": {tag: mean(v) for tag, v in self.tag_exact.items()},
                 "tag_token_accuracy": {tag: mean(v) for tag, v in self.tag_tokens.items()},
                 "box_mean_iou": mean(self.ious),
