@@ -56,13 +56,13 @@ def unstack_layers(llm_params) -> tuple:
 
 
 def write_slots(buffer, new, layer, index):
-    """`new: [B, KV, S, hd]` written into `buffer: [L, B, KV, C, hd]` at layer `layer`, slots
+    """`new: [B, S, KV, hd]` written into `buffer: [L, B, C, KV, hd]` at layer `layer`, slots
     `[index, index + S)`: one shared `index: int32[]`, or one start per row (`int32[B]`, the
     speculative verifier's rows accept different numbers of draft tokens)."""
     new = new.astype(buffer.dtype)
     if jnp.ndim(index) == 0:
-        return jax.lax.dynamic_update_slice(buffer, new[None], (layer, 0, 0, index, 0))
-    write_row = lambda rows, row_new, start: jax.lax.dynamic_update_slice(rows, row_new[None], (layer, 0, start, 0))  # noqa: E731
+        return jax.lax.dynamic_update_slice(buffer, new[None], (layer, 0, index, 0, 0))
+    write_row = lambda rows, row_new, start: jax.lax.dynamic_update_slice(rows, row_new[None], (layer, start, 0, 0))  # noqa: E731
     return jax.vmap(write_row, in_axes=(1, 0, 0), out_axes=1)(buffer, new, index)
 
 
@@ -105,7 +105,7 @@ class LlamaAttention(nn.Module):
     @nn.compact
     def __call__(self, x, cos, sin, mask, cache_kv, layer, cache_index):
         """x: [B, S, D]; mask: bool[B, S, K] over the K keys (the S new ones, or the C cache slots);
-        cache_kv: every layer's (k, v) [L, B, KV, C, hd] or None; layer: int32[] index of this layer.
+        cache_kv: every layer's (k, v) [L, B, C, KV, hd] or None; layer: int32[] index of this layer.
         Returns (out [B, S, D], cache_kv with this layer's new keys written at slot cache_index)."""
         cfg = self.cfg
         batch, length, _ = x.shape
@@ -118,8 +118,6 @@ class LlamaAttention(nn.Module):
         k = dense(kv_heads * head_dim, "k_proj")(x).reshape(batch, length, kv_heads, head_dim)
         v = dense(kv_heads * head_dim, "v_proj")(x).reshape(batch, length, kv_heads, head_dim)
         q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
-        # Keys and values head-major, [B, KV, S, hd], as the cache stores them (see kv_cache.py).
-        k, v = jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2)
 
         if cache_kv is None:
             keys, values = k, v
@@ -133,18 +131,18 @@ class LlamaAttention(nn.Module):
             values = jax.lax.dynamic_index_in_dim(cache_v, layer, axis=0, keepdims=False)
             cache_kv = (cache_k, cache_v)
             # An attention window (a mask over fewer slots than the cache, see `hidden_states`)
-            # reads only the first slots.
-            keys, values = keys[:, :, : mask.shape[-1]], values[:, :, : mask.shape[-1]]
+            # reads only the first slots: XLA on CPU transposes every key/value slot it reads.
+            keys, values = keys[:, : mask.shape[-1]], values[:, : mask.shape[-1]]
 
         # GQA: query head h uses kv head h // group (Hugging Face's repeat_kv order).
         group = heads // kv_heads
         q = q.reshape(batch, length, kv_heads, group, head_dim)
-        logits = jnp.einsum("bqngd,bncd->bngqc", q, keys.astype(self.dtype), preferred_element_type=jnp.float32)
+        logits = jnp.einsum("bqngd,bcnd->bngqc", q, keys.astype(self.dtype), preferred_element_type=jnp.float32)
         logits = logits * head_dim**-0.5
         # A finite fill keeps fully masked rows (pad queries) finite instead of NaN.
         logits = jnp.where(mask[:, None, None, :, :], logits, jnp.finfo(jnp.float32).min)
         probs = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
-        out = jnp.einsum("bngqc,bncd->bqngd", probs, values.astype(self.dtype)).reshape(batch, length, heads * head_dim)
+        out = jnp.einsum("bngqc,bcnd->bqngd", probs, values.astype(self.dtype)).reshape(batch, length, heads * head_dim)
         return dense(cfg.width, "o_proj")(out), cache_kv
 
 
@@ -172,7 +170,7 @@ class LlamaLayer(nn.Module):
 
     @nn.compact
     def __call__(self, carry, cos, sin, mask, cache_index):
-        """carry = (x [B, S, D], cache_kv (k, v) [L, B, KV, C, hd] or None, layer int32[])."""
+        """carry = (x [B, S, D], cache_kv (k, v) [L, B, C, KV, hd] or None, layer int32[])."""
         x, cache_kv, layer = carry
         cfg, dt, pdt = self.cfg, self.dtype, self.param_dtype
         h = RMSNorm(cfg.norm_eps, dt, pdt, name="input_layernorm")(x)
@@ -262,7 +260,7 @@ class Llama(nn.Module):
         return x, new_cache
 
     def _layer_by_layer(self, x, layer_params, layer_cache, cos, sin, mask, cache_index):
-        """The scanned stack unrolled over per-layer params and per-layer `[1, B, KV, C, hd]` caches."""
+        """The scanned stack unrolled over per-layer params and per-layer `[1, B, C, KV, hd]` caches."""
         cfg = self.config
         if len(layer_params) != cfg.depth or len(layer_cache[0]) != cfg.depth:
             raise ValueError(f"Llama: {len(layer_params)} layer params / {len(layer_cache[0])} cache layers "
