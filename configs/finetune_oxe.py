@@ -25,6 +25,15 @@ def get_config(variant: str = ""):
     # chains and wrote none that parsed (docs/results.md, "The README main job").
     config = config_defaults.apply_variant(config, variant, tiny_mixture="synthetic_oxe_ecot",
                                            tiny_pinned_shares={"bridge_ecot": TINY_ECOT_SHARE})
-    if variant == "tiny":  # the README main job ends with a short closed loop in the simulator
+    if variant == "tiny":
+        # The README main job (docs/results.md section 2, session 4): the closed-loop recipe's `mini`
+        # model (64 patches; a `tiny` step on 256 patches costs about as much and learns less),
+        # 600 steps of 8 rows, and no stream restarts (each restart refilled the shuffle buffer:
+        # ~54 s of a 9-minute job). It ends with a short closed loop in the simulator.
+        config.model.size = "mini"
+        config.num_steps = 600
+        config.data.global_batch_size = 8
+        config.checkpoint.every = 300
+        config.data_restart_every = -1
         config.final_closed_loop.episodes = 10
     return config

@@ -1,7 +1,7 @@
 """The recipes docs/results.md measured, pinned (config values only; no training here).
 
-The README main job (`configs/finetune_oxe.py:tiny`) is only known to write parseable chains with
-these settings; the three rows of the ECoT-vs-baseline table must differ in their answer format
+The README main job (`configs/finetune_oxe.py:tiny`) is pinned to the settings docs/results.md
+section 2 measured (time and chain quality); the three rows of the ECoT-vs-baseline table must differ in their answer format
 only (same data, same steps, same model, same optimiser).
 """
 
@@ -22,9 +22,9 @@ def load(name: str, variant: str = ""):
 
 def test_main_job_tiny_recipe_is_the_measured_one():
     tiny = load("finetune_oxe", "tiny")
-    assert tiny.model.size == "tiny" and tiny.num_steps == 200
+    assert tiny.model.size == "mini" and tiny.num_steps == 600 and tiny.data_restart_every == -1
     assert dict(tiny.data.pinned_shares) == {"bridge_ecot": 0.5}
-    assert (tiny.data.global_batch_size, tiny.data.robot_fraction, tiny.data.max_tokens) == (16, 0.75, 256)
+    assert (tiny.data.global_batch_size, tiny.data.robot_fraction, tiny.data.max_tokens) == (8, 0.75, 256)
     o = tiny.optimizer
     assert (o.learning_rate, o.schedule, o.warmup_steps, o.clip_norm) == (3e-3, "cosine", 20, 1.0)
     # the real run keeps the paper's recipe
