@@ -152,7 +152,7 @@ def test_resume_comparison_refuses_shape_changes_and_lists_the_others():
     new = load("finetune_oxe", "tiny")
     new.seed, new.data.global_batch_size, new.optimizer.learning_rate = 7, 32, 3e-4
     refused, changed = compare_configs(saved, new.to_dict())
-    assert refused == [] and changed == ["data.global_batch_size: 16 -> 32", "optimizer.learning_rate: 0.003 -> 0.0003",
+    assert refused == [] and changed == ["data.global_batch_size: 8 -> 32", "optimizer.learning_rate: 0.003 -> 0.0003",
                                          "seed: 42 -> 7"]
     new.data.chain_layout, new.optimizer.frozen = "naive", ("dino",)
     refused, _ = compare_configs(saved, new.to_dict())

@@ -20,8 +20,9 @@ from ecot_jax.training.metric_logging import read_jsonl
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NUM_STEPS = 10
 # Small and quick, the same for every run here; checkpoint cadence may differ between runs, the
-# data restart cadence may not (it is part of the data stream).
-OVERRIDES = {"num_steps": NUM_STEPS, "data.global_batch_size": 8, "data.max_tokens": 160,
+# data restart cadence may not (it is part of the data stream). The `tiny` model, whatever size
+# the main job trains: these tests are about the run's mechanics, not its model.
+OVERRIDES = {"model.size": "tiny", "num_steps": NUM_STEPS, "data.global_batch_size": 8, "data.max_tokens": 160,
              "data_restart_every": 4, "checkpoint.async_save": True, "logging.every": 1, "mesh.fsdp": 2,
              "mesh.data": -1, "logging.tensorboard": True, "final_closed_loop.episodes": 0}
 
