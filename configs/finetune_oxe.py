@@ -27,9 +27,9 @@ def get_config(variant: str = ""):
                                            tiny_pinned_shares={"bridge_ecot": TINY_ECOT_SHARE})
     if variant == "tiny":
         # The README main job (docs/results.md section 2, session 4): the closed-loop recipe's `mini`
-        # model (64 patches; a `tiny` step on 256 patches costs about as much and learns less),
-        # 600 steps of 8 rows, and no stream restarts (each restart refilled the shuffle buffer:
-        # ~54 s of a 9-minute job). It ends with a short closed loop in the simulator.
+        # model on 64 patches (session 3's `tiny` on 256 patches, 200 steps, wrote no chain that
+        # parsed), 600 steps of 8 rows, and no stream restarts (each restart refilled the shuffle
+        # buffer: ~54 s of a 9-minute job). It ends with a short closed loop in the simulator.
         config.model.size = "mini"
         config.num_steps = 600
         config.data.global_batch_size = 8
