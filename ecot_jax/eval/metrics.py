@@ -80,15 +80,10 @@ def token_accuracy(predicted_ids: Sequence[int], truth_ids: Sequence[int]) -> fl
     return hits / len(truth_ids)
 
 
-def chain_failed(parsed: ParsedChain, layout: str) -> bool:
-    """A parse problem, or a tag of the layout missing."""
-    expected = set(get_layout(layout).tags)
-    return bool(parsed.problems) or not expected.issubset(parsed.raw)
-
-
 def first_problem(parsed: ParsedChain, layout: str) -> str | None:
     """What went wrong first in a chain, as a category that counts across frames (numbers and
-    quoted text removed), or None for a chain that parses.
+    quoted text removed), or None for a chain that parses: no parse problem and every tag of the
+    layout present (a chain that fails is one with a first problem).
 
     >>> first_problem(parse_chain("TASK: a PLAN: b TASK: c"), "released")
     'duplicate tag TASK: ignored'
@@ -136,10 +131,11 @@ class EvalAccumulator:
         if self.layout == "none" or not frame.chain:
             return frame_metrics
         parsed, truth = generation.parsed, parse_chain(frame.chain)
-        failed = chain_failed(parsed, self.layout)
+        problem = first_problem(parsed, self.layout)
+        failed = problem is not None
         self.failures.append(failed)
         if failed:
-            self.first_problems[first_problem(parsed, self.layout)] += 1
+            self.first_problems[problem] += 1
         for tag, content in truth.raw.items():
             predicted = parsed.raw.get(tag)
             self.tag_exact[tag.value].append(predicted == content)
