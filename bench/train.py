@@ -50,10 +50,9 @@ def _rate(step, rows: int, steps: int, sync=lambda out: None) -> float:
     return rows * steps / (time.perf_counter() - start)
 
 
-def ours_setup(args):
-    _harness.assert_not_imported("torch")
+def build_ours_step(args):
+    """Our jitted train step at `args.model` on a random batch -> (`one()`: one step, its metrics; info)."""
     import jax
-    import jax.numpy as jnp
 
     from ecot_jax.models import VLA, get_model_config
     from ecot_jax.text.actions import ActionTokenizer
@@ -77,10 +76,21 @@ def ours_setup(args):
         state["state"], metrics = step(state["state"], device_batch)
         return metrics
 
-    for _ in range(args.warmup):
-        jax.block_until_ready(one())
     info = {"flops_per_example": flops.train_flops_per_example(cfg, args.text_len, frozen_towers=False),
             "device": jax.devices()[0].device_kind, "num_patches": cfg.num_patches}
+    return one, info
+
+
+def ours_setup(args):
+    _harness.assert_not_imported("torch")
+    import jax
+    import jax.numpy as jnp
+
+    from ecot_jax.training import flops
+
+    one, info = build_ours_step(args)
+    for _ in range(args.warmup):
+        jax.block_until_ready(one())
 
     def measure():
         return {"examples_per_s": _rate(one, args.batch_size, args.steps, jax.block_until_ready),

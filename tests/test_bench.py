@@ -1,5 +1,6 @@
 """The benchmarks run: the harness (one process per side, interleaved, JSON), the forward bench at
-the tiniest shapes with both runtimes, and the prepared GPU check in its `--dry_run` (CPU) form.
+the tiniest shapes with both runtimes, the op profiler on a train step and a decode loop, and the
+prepared GPU check in its `--dry_run` (CPU) form.
 Nothing here times anything; the numbers are the benches' business."""
 
 import json
@@ -8,6 +9,8 @@ import subprocess
 import sys
 import textwrap
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "bench"
@@ -70,6 +73,27 @@ def test_forward_bench_smallest_run_prints_json():
     assert set(report["ratio_ours_over_torch"]) == {"forward", "forward+backward"}
     # The HF checkpoint holds more tensors than the forward uses (SigLIP's head, unused blocks).
     assert 0 < report["info"]["ours"]["params_m"] <= report["info"]["torch"]["params_m"]
+
+
+@pytest.mark.parametrize("script", sorted(p.name for p in BENCH.glob("*.py") if ">>>" in p.read_text()))
+def test_bench_docstring_examples_pass(script):
+    run(["-m", "doctest", BENCH / script], cwd=BENCH)  # exits non-zero when an example fails
+
+
+def test_op_profile_charges_train_and_decode_ops_to_model_code():
+    train = json.loads(run([BENCH / "op_profile.py", "--what", "train", "--model", "tiny", "--batch_size", "2",
+                            "--text_len", "16", "--calls", "1", "--json"]).stdout)
+    groups = {row["group"]: row["ms"] for row in train["groups"]}
+    assert train["ops"] > 0 and train["matched_ops"] > 0.5 * train["ops"]  # the HLO dump names most ops
+    assert abs(sum(row["share"] for row in train["groups"]) - 1) < 1e-3
+    # A train step differentiates the LLM: its layers show up forward and backward.
+    assert groups["forward VLA.text_logits/llm.hidden_states/layers"] > 0
+    assert groups["backward VLA.text_logits/llm.hidden_states/layers"] > 0
+    decode = json.loads(run([BENCH / "op_profile.py", "--what", "decode", "--model", "tiny", "--batch", "2",
+                             "--new_tokens", "4", "--calls", "1", "--depth", "2", "--json"]).stdout)
+    groups = {row["group"] for row in decode["groups"]}
+    assert "forward VLA.prefill/llm.hidden_states" in groups and "forward VLA.decode_step/llm.hidden_states" in groups
+    assert not any(group.startswith("backward") for group in groups)
 
 
 def test_gpu_check_dry_run():
