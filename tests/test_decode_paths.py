@@ -32,8 +32,8 @@ def test_kv_cache_unstacked_round_trip():
     cache = cache.replace(k=jnp.arange(cache.k.size, dtype=jnp.float32).reshape(cache.k.shape))
     split = cache.unstacked()
     assert split.is_unstacked and not cache.is_unstacked and split.size == cache.size == 5
-    assert [k.shape for k in split.k] == [(2, 2, 5, 4)] * 3  # [B, KV, C, hd]: no length-1 layer axis
-    np.testing.assert_array_equal(split.k[1], cache.k[1])
+    assert [k.shape for k in split.k] == [(1, 2, 5, 2, 4)] * 3
+    np.testing.assert_array_equal(split.k[1][0], cache.k[1])
     np.testing.assert_array_equal(split.stacked().k, cache.k)
     assert split.unstacked() is split and cache.stacked() is cache
 
@@ -50,8 +50,7 @@ def test_layer_by_layer_decode_equals_scanned_decode(tiny_vla, images):  # noqa:
         token = jnp.asarray(token, jnp.int32)
         want, scanned = _decode(model, params, token, scanned, None)
         got, split = _decode(model, params, token, split, layers)
-        # Two differently fused programs: float32 round-off relative to the logits' scale (|logit| ~ 60).
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6 * float(np.abs(want).max()), err_msg=f"step {step}")
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5, err_msg=f"step {step}")
         assert split.is_unstacked and int(split.index) == int(scanned.index)
     np.testing.assert_allclose(split.stacked().k, scanned.k, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(split.stacked().v, scanned.v, rtol=1e-5, atol=1e-6)

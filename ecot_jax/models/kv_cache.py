@@ -6,23 +6,14 @@ so left- or right-padding both work), and every decode step writes one token per
 
 >>> cache = KVCache.empty(num_layers=2, batch=3, size=64, num_kv_heads=2, head_dim=16, dtype="float32")
 >>> cache.k.shape, cache.valid.shape, int(cache.index)
-((2, 3, 2, 64, 16), (3, 64), 0)
+((2, 3, 64, 2, 16), (3, 64), 0)
 
-Keys and values are stored head-major, `[L, B, KV, C, hd]`: attention multiplies each (row, kv
-head) pair's `C x hd` slots with its queries, so with the batch and head axes leading no backend
-has to transpose the cache window for that batched product. On CPU, slot-major storage
-(`[L, B, C, KV, hd]`) made every decode step copy-transpose every layer's window: at batch 8-32
-that was about half of a decode step of the `mini` model.
-
-A decode loop splits `k` and `v` per layer once (`unstacked()`: tuples of `[B, KV, C, hd]`), so no
-step copies a layer out of the stacked buffer, and joins them back with `stacked()`. The per-layer
-arrays carry no leading length-1 layer axis on purpose: with one, XLA on CPU fused the in-place
-write into the (bitcast) read that attention makes of it, and then had to copy the whole layer's
-cache up to three times per step to keep the write in place.
+A decode loop splits `k` and `v` per layer once (`unstacked()`: tuples of `[1, B, C, KV, hd]`, so
+no step copies a layer out of the stacked buffer) and joins them back with `stacked()`:
 
 >>> split = cache.unstacked()
 >>> len(split.k), split.k[0].shape, split.size, split.stacked().k.shape
-(2, (3, 2, 64, 16), 64, (2, 3, 2, 64, 16))
+(2, (1, 3, 64, 2, 16), 64, (2, 3, 64, 2, 16))
 """
 
 from __future__ import annotations
@@ -34,15 +25,15 @@ import jax.numpy as jnp
 
 @flax.struct.dataclass
 class KVCache:
-    k: jax.Array  # [L, B, KV, C, hd] (compute dtype); `unstacked()`: L arrays [B, KV, C, hd]
-    v: jax.Array  # [L, B, KV, C, hd]
+    k: jax.Array  # [L, B, C, KV, hd] (compute dtype); `unstacked()`: L arrays [1, B, C, KV, hd]
+    v: jax.Array  # [L, B, C, KV, hd]
     valid: jax.Array  # bool[B, C]: slot holds a real (non-pad) token
     position: jax.Array  # int32[B]: position id the next token of each row gets
     index: jax.Array  # int32[]: next slot to write; int32[B] (one per row) in the speculative verifier
 
     @classmethod
     def empty(cls, num_layers: int, batch: int, size: int, num_kv_heads: int, head_dim: int, dtype) -> "KVCache":
-        shape = (num_layers, batch, num_kv_heads, size, head_dim)
+        shape = (num_layers, batch, size, num_kv_heads, head_dim)
         return cls(
             k=jnp.zeros(shape, dtype),
             v=jnp.zeros(shape, dtype),
@@ -57,19 +48,19 @@ class KVCache:
 
     @property
     def size(self) -> int:
-        return self.k[0].shape[2] if self.is_unstacked else self.k.shape[3]
+        return (self.k[0] if self.is_unstacked else self.k).shape[2]
 
     def unstacked(self) -> KVCache:
-        """`k`, `v` as tuples of per-layer `[B, KV, C, hd]` arrays (a no-op if already split)."""
+        """`k`, `v` as tuples of per-layer `[1, B, C, KV, hd]` arrays (a no-op if already split)."""
         if self.is_unstacked:
             return self
         def split(x):
-            return tuple(x[i] for i in range(x.shape[0]))
+            return tuple(x[i : i + 1] for i in range(x.shape[0]))
 
         return self.replace(k=split(self.k), v=split(self.v))
 
     def stacked(self) -> KVCache:
-        """The inverse of `unstacked()`: `k`, `v` back to `[L, B, KV, C, hd]`."""
+        """The inverse of `unstacked()`: `k`, `v` back to `[L, B, C, KV, hd]`."""
         if not self.is_unstacked:
             return self
-        return self.replace(k=jnp.stack(self.k), v=jnp.stack(self.v))
+        return self.replace(k=jnp.concatenate(self.k, axis=0), v=jnp.concatenate(self.v, axis=0))
