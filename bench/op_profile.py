@@ -28,6 +28,7 @@ import importlib.util
 import json
 import os
 import re
+import shutil
 import sys
 import tempfile
 import time
@@ -139,6 +140,7 @@ def profile(args) -> dict:
     with gzip.open(trace) as f:
         events = [e for e in json.load(f)["traceEvents"] if e.get("ph") == "X" and "hlo_op" in e.get("args", {})
                   and not _CONTROL_FLOW.match(e["args"]["hlo_op"])]
+    shutil.rmtree(trace_dir, ignore_errors=True)
     names = hlo_op_names(os.environ["OP_PROFILE_DUMP"])
     groups, top_ops = collections.Counter(), collections.Counter()
     for event in events:
@@ -163,7 +165,10 @@ def main(argv=None) -> int:
     dump_dir = tempfile.mkdtemp(prefix="op_profile_hlo_")
     os.environ["OP_PROFILE_DUMP"] = dump_dir
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_dump_to={dump_dir} --xla_dump_hlo_as_text".strip()
-    report = profile(args)
+    try:
+        report = profile(args)
+    finally:
+        shutil.rmtree(dump_dir, ignore_errors=True)
     if args.json:
         print(json.dumps(report, indent=1))
         return 0
