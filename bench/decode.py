@@ -66,10 +66,7 @@ def ours_setup(args):
     from ecot_jax.testing.random_checkpoint import random_params
 
     cfg = get_model_config(args.size).replace(dtype="float32", remat_policy="none")
-    params = random_params(cfg, seed=0)
-    head = np.array(params["llm"]["lm_head"]["kernel"])
-    head[:, cfg.eos_token_id] = 0.0  # never stop early (see module doc)
-    params["llm"]["lm_head"]["kernel"] = head
+    params = random_params(cfg, seed=0, never_eos=True)  # never stop early (see module doc)
     state = {}
     for key, spec in tensor_specs(cfg).items():  # the LLM in Hugging Face's layout, for the other side
         if key.startswith(LLM_PREFIX):

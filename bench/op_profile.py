@@ -99,8 +99,7 @@ def build_program(args):
     if args.what == "train":
         spec = importlib.util.spec_from_file_location("bench_train", Path(__file__).with_name("train.py"))
         bench_train = importlib.util.module_from_spec(spec)
-        sys.path.insert(0, str(Path(__file__).parent))  # bench/train.py imports _harness
-        spec.loader.exec_module(bench_train)
+        spec.loader.exec_module(bench_train)  # its `import _harness` resolves: this script's folder is on sys.path
         one, _ = bench_train.build_ours_step(args)
         return (lambda: jax.block_until_ready(one())), \
             f"train step, {args.model}, batch {args.batch_size} x {args.text_len} tokens, {args.dtype}, remat {args.remat_policy}"
@@ -110,10 +109,7 @@ def build_program(args):
     from ecot_jax.testing.random_checkpoint import random_params
 
     cfg = get_model_config(args.model).replace(dtype="float32")
-    params = random_params(cfg, seed=0)
-    head = np.array(params["llm"]["lm_head"]["kernel"])
-    head[:, cfg.eos_token_id] = 0.0  # random logits never favour EOS, so every row decodes the whole budget
-    params["llm"]["lm_head"]["kernel"] = head
+    params = random_params(cfg, seed=0, never_eos=True)  # every row decodes the whole budget
     sampler = Sampler(VLA(cfg), jax.device_put(params), max_new_tokens=args.new_tokens)
     rng = np.random.default_rng(0)
     prompts = [[cfg.bos_token_id] + rng.integers(3, cfg.base_vocab_size, 20 + (7 * b) % 13).tolist() for b in range(args.batch)]

@@ -33,8 +33,11 @@ def small_vla_config(image_size: int = 56, dtype: str = "float32") -> VLAConfig:
                        dtype=dtype, remat_policy="none")
 
 
-def random_params(config: VLAConfig, seed: int = 0, logit_scale: float = 1.0):
-    """Initialised params of `VLA(config)`; `logit_scale` multiplies the lm_head (sharper argmax)."""
+def random_params(config: VLAConfig, seed: int = 0, logit_scale: float = 1.0, never_eos: bool = False):
+    """Initialised params of `VLA(config)`; `logit_scale` multiplies the lm_head (sharper argmax).
+
+    `never_eos` zeroes the lm_head's EOS column: EOS then has logit 0, which random weights
+    (almost) never make the argmax, so a decode benchmark's rows run their whole token budget."""
     from ecot_jax.models.vla import VLA
 
     size = config.image_size
@@ -45,6 +48,8 @@ def random_params(config: VLAConfig, seed: int = 0, logit_scale: float = 1.0):
     params = jax.tree_util.tree_map(lambda x: np.array(x), params)  # writable host copies
     if logit_scale != 1.0:
         params["llm"]["lm_head"]["kernel"] = params["llm"]["lm_head"]["kernel"] * np.float32(logit_scale)
+    if never_eos:
+        params["llm"]["lm_head"]["kernel"][:, config.eos_token_id] = 0.0
     return params
 
 
