@@ -4,6 +4,7 @@
     python eval.py --checkpoint=ckpt/ecot-bridge --data_root=data/tensorflow_datasets --unnorm_key=bridge_orig
     python eval.py --closed_loop --checkpoint=DIR --suites=all --episodes=50 --out=OUT \\
         [--view=train|ood|both] [--reasoning=every_step|freeze|async|speculative] [--batch=N] [--compare=DIR2]
+        [--oracle_reasoning=chain|high_level]          # the true chain forced each step: is writing it the problem?
     python eval.py --closed_loop --policy=expert --episodes=20 --out=OUT      # the scripted expert
 
 Offline: OUT/report.json (action token accuracy, action L1/MSE per dim in normalised and real
@@ -50,6 +51,9 @@ flags.DEFINE_enum("view", "train", ["train", "ood", "both"], "Closed loop: camer
 flags.DEFINE_enum("reasoning", "every_step", ["every_step", "freeze", "async", "speculative"],
                   "Closed loop: reasoning reuse mode (speculative: lossless draft verification of the previous chain).")
 flags.DEFINE_integer("freeze_every", 5, "Closed loop, --reasoning=freeze: steps between full chains.")
+flags.DEFINE_enum("oracle_reasoning", None, ["chain", "high_level"],
+                  "Closed loop, tabletop only: force the true chain of each state (the synthetic data's) into the "
+                  "policy every step. chain: it writes only the action; high_level: it writes MOVE REASONING onwards.")
 flags.DEFINE_integer("batch", 8, "Closed loop: envs stepped in lockstep (one batched sampler call per step).")
 flags.DEFINE_string("compare", None, "Closed loop: a second checkpoint (or expert) run on the same seeds, shown side by side.")
 flags.DEFINE_integer("seed", 0, "Closed loop: first episode seed of every suite.")
@@ -81,7 +85,7 @@ def _closed_loop() -> int:
         episodes=FLAGS.episodes if FLAGS["episodes"].present else 50, out=FLAGS.out, view=FLAGS.view,
         reasoning=FLAGS.reasoning, freeze_every=FLAGS.freeze_every, batch=FLAGS.batch, compare=FLAGS.compare,
         unnorm_key=FLAGS.unnorm_key, max_new_tokens=FLAGS.max_new_tokens, dtype=FLAGS.dtype, step=FLAGS.step,
-        first_seed=FLAGS.seed, max_steps=FLAGS.max_steps,
+        first_seed=FLAGS.seed, max_steps=FLAGS.max_steps, oracle_reasoning=FLAGS.oracle_reasoning,
         gif_episodes=2 if FLAGS.gif_episodes is None else FLAGS.gif_episodes)
     run_closed_loop_eval(settings)
     print(f"results: {os.path.join(FLAGS.out, 'closed_loop.json')}  page: {os.path.join(FLAGS.out, 'index.html')}",

@@ -96,6 +96,7 @@ class ClosedLoopSettings:
     max_steps: int | None = None  # a cap on top of the env's own time limit
     gif_episodes: int = 2  # per suite and view
     progress: bool = True
+    oracle_reasoning: str | None = None  # "chain" | "high_level": the true chain forced each step (eval.oracle_reasoning)
 
 
 def _reuse(settings: ClosedLoopSettings):
@@ -157,6 +158,19 @@ def _warm_up(policy, world: World, specs: list[EpisodeSpec], batch: int) -> floa
     return time.perf_counter() - began
 
 
+def _oracle_policy(local, scope: str, chain_layout: str, world: World):
+    """envs -> the checkpoint's policy with the true chain forced each step (`eval.oracle_reasoning`)."""
+    from ecot_jax.eval.oracle_reasoning import ORACLE_SCOPES, OracleReasoningPolicy
+
+    if scope not in ORACLE_SCOPES:
+        raise ValueError(f"--oracle_reasoning={scope!r} is not one of {ORACLE_SCOPES}")
+    if world.name != "tabletop":
+        raise ValueError(f"--oracle_reasoning reads the simulator's state: the built-in tabletop world only, not {world.name}")
+    if chain_layout in (None, "none"):
+        raise ValueError("--oracle_reasoning: this checkpoint writes no reasoning (chain_layout 'none')")
+    return lambda envs: OracleReasoningPolicy(local, envs, scope, chain_layout)
+
+
 def _run_policy(label: str, source: str | None, settings: ClosedLoopSettings, world: World,
                 specs: list[EpisodeSpec], out_dir: Path) -> dict:
     if source is None:
@@ -164,10 +178,12 @@ def _run_policy(label: str, source: str | None, settings: ClosedLoopSettings, wo
     else:
         local, meta = checkpoint_policy(source, settings)
         make_policy = lambda envs: local  # noqa: E731  (one model for every view)
+        if settings.oracle_reasoning:
+            make_policy = _oracle_policy(local, settings.oracle_reasoning, meta.chain_layout, world)
         warm_up_s = _warm_up(local, world, specs, settings.batch)
         described = {"policy": "checkpoint", "checkpoint": str(source), "chain_layout": meta.chain_layout,
                      "step": meta.step, "unnorm_key": local.policy.unnorm_key, "reasoning": settings.reasoning,
-                     "warm_up_s": warm_up_s}
+                     "oracle_reasoning": settings.oracle_reasoning, "warm_up_s": warm_up_s}
     try:
         result = run_closed_loop(specs, world.make_env, make_policy, batch=settings.batch, max_steps=settings.max_steps,
                                  gif_episodes=settings.gif_episodes, out_dir=out_dir, progress=settings.progress)

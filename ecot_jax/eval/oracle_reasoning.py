@@ -1,0 +1,125 @@
+"""Oracle reasoning in the closed loop: the chain the synthetic data would hold for the
+simulator's *current* state, forced into the policy so that it writes only the rest.
+
+The ECoT paper corrects a policy's reasoning by hand (its interventions); here the correction is
+the ground truth, every step. That separates the two halves of an ECoT policy: a policy that fails
+with its own chains but succeeds with the true ones fails at *writing* the chain (perception:
+boxes, gripper points, the task phase), not at acting on it. Two levels (`ORACLE_SCOPES`):
+
+- `chain`: the whole chain is forced; the policy writes only the action tokens.
+- `high_level`: TASK, PLAN, VISIBLE OBJECTS (true boxes), SUBTASK REASONING and SUBTASK are
+  forced; the policy writes MOVE REASONING, MOVE, GRIPPER POSITION and the action itself.
+
+The true chain of a state is what `ecot_jax.data.synthetic` records for an expert episode: the
+scripted expert (`sim.expert.Expert`) is shadowed through the episode, and at each step a copy of
+it acts ahead from a copy of the state (`HORIZON` steps, no rendering) to give the step's phase,
+its movement primitive and the next gripper points; the boxes are those of the current frame.
+On a trajectory the expert drives, these are exactly the recorded training chains (a test).
+
+Example (a sketch, not run)::
+
+    oracle = OracleReasoner(envs, layout="released")
+    oracle.chain(slot)      # 'TASK: Put the blue ball in the yellow bowl. PLAN: ... GRIPPER POSITION: [...]'
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Sequence
+
+import numpy as np
+
+from ecot_jax.client.protocols import Observation, PolicyAct
+from ecot_jax.data.synthetic.reasoning import reasoning_for_step
+from ecot_jax.labeling.primitives import WINDOW, movement_primitives
+from ecot_jax.sim import dynamics
+from ecot_jax.sim.env import TabletopEnv, render_state
+from ecot_jax.sim.expert import Expert
+from ecot_jax.sim.render import visible_boxes
+from ecot_jax.text.chains import build_chain, get_layout
+
+ORACLE_SCOPES = ("chain", "high_level")
+# Steps the expert acts ahead: the movement primitive of a step looks WINDOW states ahead and the
+# released layout lists 5 gripper points (the step's and the next 4).
+HORIZON = max(WINDOW, 5) + 1
+
+
+def _shadowed(env: TabletopEnv, shadows: dict) -> Expert:
+    """The expert following `env`'s current episode, created at the episode's first step."""
+    key = id(env)
+    episode, expert = shadows.get(key, (None, None))
+    if episode != env.episode:
+        expert = Expert(env.task, env.seed)
+        shadows[key] = (env.episode, expert)
+    return expert
+
+
+def look_ahead(expert: Expert, state: dynamics.SimState, horizon: int = HORIZON) -> tuple[np.ndarray, list[str], Expert]:
+    """Copies of `expert` and `state` acted forward: (states f64[T, 7] (pose + opening), the phase
+    label of each step's action, the expert as it is after acting on `state`). The copies stop at
+    the expert's `done`, as a recorded episode does; nothing passed in is changed."""
+    expert, state = copy.deepcopy(expert), copy.deepcopy(state)
+    states, phases, after_first = [], [], None
+    for t in range(horizon):
+        action, phase = expert.act(state)
+        if t == 0:
+            after_first = copy.deepcopy(expert)
+        states.append(np.concatenate([state.pose, [state.opening]]))
+        phases.append(phase)
+        if phase == "done":
+            break
+        dynamics.advance(state, action)
+    return np.stack(states), phases, after_first
+
+
+def true_chain(env: TabletopEnv, expert: Expert, layout: str = "released") -> tuple[str, Expert]:
+    """(The recorded-data chain of `env`'s current state, the expert advanced past this step)."""
+    states, phases, advanced = look_ahead(expert, env.state)
+    main_camera = env.cameras[0]
+    view, objects = render_state(main_camera, env.state, labels=True)
+    boxes = visible_boxes(view.labels, view.silhouette_area, objects)
+    pixels = main_camera.project(states[:, :3])
+    features = {"gripper_position": [[int(round(float(u))), int(round(float(v)))] for u, v in pixels],
+                "bboxes": [boxes]}
+    target, container = env.task.target, env.task.container
+    # float32, as the dataset records the state: the expert's whole 1-3 cm steps sit exactly on the
+    # primitives' 3 cm threshold, where the rounding decides the label.
+    move = movement_primitives(states.astype(np.float32))[0]
+    reasoning = reasoning_for_step(phases[0], target.phrase, container.phrase, container.kind, move)
+    return build_chain(reasoning, features, 0, layout), advanced
+
+
+class OracleReasoner:
+    """The true chain of each env slot's current state (`chain(slot)`); call it once per step."""
+
+    def __init__(self, envs: Sequence[TabletopEnv], layout: str = "released"):
+        self.envs = list(envs)
+        self.layout = get_layout(layout).name
+        self._shadows: dict = {}
+
+    def chain(self, slot: int) -> str:
+        env = self.envs[slot]
+        text, advanced = true_chain(env, _shadowed(env, self._shadows), self.layout)
+        self._shadows[id(env)] = (env.episode, advanced)
+        return text
+
+
+class OracleReasoningPolicy:
+    """`BatchPolicy` over a `LocalBatchPolicy` whose chains are corrected to the truth each step
+    (`scope` one of `ORACLE_SCOPES`); the acts' `chain_text` is what the model then saw and wrote."""
+
+    def __init__(self, local, envs: Sequence[TabletopEnv], scope: str, layout: str):
+        if scope not in ORACLE_SCOPES:
+            raise ValueError(f"oracle reasoning scope {scope!r} is not one of {ORACLE_SCOPES}")
+        if not all(isinstance(env, TabletopEnv) for env in envs):
+            raise ValueError("oracle reasoning reads the simulator's state: it runs in the built-in tabletop world only")
+        self.local, self.scope = local, scope
+        self.oracle = OracleReasoner(envs, layout)
+
+    def reset(self, slots: Sequence[int]) -> None:
+        self.local.reset(slots)
+
+    def act(self, slots: Sequence[int], observations: Sequence[Observation]) -> list[PolicyAct]:
+        for slot in slots:
+            self.local.policy.correct(self.oracle.chain(slot), hold_steps=1, scope=self.scope, slot=slot)
+        return self.local.act(slots, observations)

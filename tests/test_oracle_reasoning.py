@@ -1,0 +1,117 @@
+"""Oracle reasoning (`ecot_jax.eval.oracle_reasoning`): on the expert's own trajectory the true
+chain of every state is exactly the chain the synthetic world records for that step."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from ecot_jax.data.synthetic.generate import _bridge_examples, bridge_file_key
+from ecot_jax.eval.oracle_reasoning import OracleReasoner, OracleReasoningPolicy, look_ahead
+from ecot_jax.sim.env import TabletopEnv
+from ecot_jax.sim.expert import Expert, record_episode
+from ecot_jax.sim.tasks import suite_task
+from ecot_jax.text.chains import build_chain, get_layout, tag_spans
+
+
+def _recorded_chains(seed: int, task) -> list[str]:
+    """The generator's own record of the expert's episode, as training chains per step."""
+    episode = record_episode(TabletopEnv(render=False), seed, task)
+    records, texts = {}, []
+    for _ in _bridge_examples(0, [episode], 0, records, texts, lambda: None):
+        pass
+    file_path, episode_id = bridge_file_key(0)
+    record = records[file_path][str(episode_id)]
+    return [build_chain(record["reasoning"][str(t)], record["features"], t) for t in range(episode.num_steps)], episode
+
+
+@pytest.mark.parametrize("suite,seed", [("in_distribution", 3), ("spatial", 5), ("clutter", 8)])
+def test_true_chain_equals_the_recorded_chain_along_the_expert_trajectory(suite, seed):
+    task = suite_task(suite, seed)
+    recorded, episode = _recorded_chains(seed, task)
+    env = TabletopEnv()
+    env.reset(seed, task)
+    oracle = OracleReasoner([env])
+    compared = 0
+    for t, action in enumerate(episode.actions):
+        if env.done:  # the closed loop ends at success; the recording goes on through the retreat
+            break
+        chain = oracle.chain(0)
+        assert chain == recorded[t], f"step {t}"
+        env.step(action)
+        compared += 1
+    assert compared > 20 and env.success()
+    assert [tag for tag, _, _ in tag_spans(recorded[0])] == list(get_layout("released").tags)
+
+
+def test_look_ahead_leaves_the_expert_and_state_untouched():
+    env = TabletopEnv(render=False)
+    env.reset(2, suite_task("in_distribution", 2))
+    expert = Expert(env.task, env.seed)
+    pose, phase = env.state.pose.copy(), expert.phase
+    states, phases, advanced = look_ahead(expert, env.state)
+    assert np.array_equal(env.state.pose, pose) and expert.phase == phase and expert.phase_steps == 0
+    assert len(states) == len(phases) > 4 and phases[0] == "wait" and advanced.phase_steps == 1
+    np.testing.assert_array_equal(states[0][:6], pose)
+
+
+def test_oracle_policy_forces_the_true_chain_and_refuses_other_worlds():
+    class Recorder:  # stands in for LocalBatchPolicy: what the oracle asks the policy to force
+        def __init__(self):
+            self.forced, self.policy = [], self
+        def correct(self, text, *, hold_steps, scope, slot):
+            self.forced.append((slot, text, hold_steps, scope))
+        def reset(self, slots):
+            pass
+        def act(self, slots, observations):
+            return ["act"] * len(slots)
+
+    envs = [TabletopEnv(), TabletopEnv()]
+    observations = [env.reset(seed, suite_task("in_distribution", seed)) for seed, env in enumerate(envs)]
+    local = Recorder()
+    policy = OracleReasoningPolicy(local, envs, "high_level", "released")
+    assert policy.act([0, 1], observations) == ["act", "act"]
+    assert [(slot, hold, scope) for slot, _, hold, scope in local.forced] == [(0, 1, "high_level"), (1, 1, "high_level")]
+    assert local.forced[0][1] == OracleReasoner([envs[0]]).chain(0)
+    with pytest.raises(ValueError, match="scope"):
+        OracleReasoningPolicy(local, envs, "everything", "released")
+    with pytest.raises(ValueError, match="tabletop"):
+        OracleReasoningPolicy(local, [object()], "chain", "released")
+
+
+def test_closed_loop_cli_runs_a_checkpoint_with_oracle_reasoning(tmp_path, random_checkpoint_dir):
+    from ecot_jax.eval.closed_loop_cli import ClosedLoopSettings, run_closed_loop_eval
+
+    settings = ClosedLoopSettings(checkpoint=str(random_checkpoint_dir), suites="in_distribution", episodes=2, batch=2,
+                                  max_steps=2, max_new_tokens=12, oracle_reasoning="chain", gif_episodes=0,
+                                  out=str(tmp_path / "out"), progress=False)
+    report = run_closed_loop_eval(settings)
+    cell = report["suites"]["in_distribution"]["train"]
+    assert report["oracle_reasoning"] == "chain" and cell["episodes"] == 2 and cell["mean_steps"] == 2
+    with pytest.raises(ValueError, match="oracle_reasoning"):
+        run_closed_loop_eval(dataclasses.replace(settings, oracle_reasoning="all"))
+
+
+@pytest.mark.parametrize("scope", ["chain", "high_level"])
+def test_a_checkpoint_policy_continues_the_forced_true_chain(random_checkpoint_dir, scope):
+    from ecot_jax.eval.closed_loop_cli import ClosedLoopSettings, checkpoint_policy
+    from ecot_jax.inference.generation import high_level_prefix
+
+    local, meta = checkpoint_policy(str(random_checkpoint_dir), ClosedLoopSettings(max_new_tokens=12))
+    try:
+        env = TabletopEnv()
+        observation = env.reset(4, suite_task("in_distribution", 4))
+        twin = OracleReasoner([env], meta.chain_layout)  # the same true chains, step for step
+        policy = OracleReasoningPolicy(local, [env], scope, meta.chain_layout)
+        policy.reset([0])
+        for _ in range(2):  # the correction holds one step: it is forced again at every step
+            truth = twin.chain(0)
+            [act] = policy.act([0], [observation])
+            observation = env.step(act.action)[0]
+            if scope == "chain":  # the model wrote only the action tokens after it
+                assert act.chain_text == truth and act.tokens > 0
+            else:  # the model wrote MOVE REASONING's content onwards
+                forced = high_level_prefix(truth)
+                assert act.chain_text.startswith(forced) and len(act.chain_text) > len(forced)
+    finally:
+        local.close()
