@@ -16,10 +16,15 @@ it acts ahead from a copy of the state (`HORIZON` steps, no rendering) to give t
 its movement primitive and the next gripper points; the boxes are those of the current frame.
 On a trajectory the expert drives, these are exactly the recorded training chains (a test).
 
-Example (a sketch, not run)::
-
-    oracle = OracleReasoner(envs, layout="released")
-    oracle.chain(slot)      # 'TASK: Put the blue ball in the yellow bowl. PLAN: ... GRIPPER POSITION: [...]'
+>>> from ecot_jax.sim.tasks import suite_task
+>>> env = TabletopEnv()
+>>> _ = env.reset(3, suite_task("in_distribution", 3))
+>>> oracle = OracleReasoner([env], layout="released")
+>>> chain = oracle.chain(0)                          # once per control step
+>>> chain[:44]
+'TASK: Put the blue block in the purple bowl.'
+>>> chain[chain.index("MOVE:"):]
+'MOVE: move down GRIPPER POSITION: [125, 91, 125, 91, 125, 104, 125, 115, 125, 116]'
 """
 
 from __future__ import annotations
