@@ -53,7 +53,8 @@ flags.DEFINE_enum("reasoning", "every_step", ["every_step", "freeze", "async", "
 flags.DEFINE_integer("freeze_every", 5, "Closed loop, --reasoning=freeze: steps between full chains.")
 flags.DEFINE_enum("oracle_reasoning", None, ["chain", "high_level"],
                   "Closed loop, tabletop only: force the true chain of each state (the synthetic data's) into the "
-                  "policy every step. chain: it writes only the action; high_level: it writes MOVE REASONING onwards.")
+                  "policy every step (--compare's checkpoint too). chain: it writes only the action; high_level: it "
+                  "writes MOVE REASONING onwards.")
 flags.DEFINE_integer("batch", 8, "Closed loop: envs stepped in lockstep (one batched sampler call per step).")
 flags.DEFINE_string("compare", None, "Closed loop: a second checkpoint (or expert) run on the same seeds, shown side by side.")
 flags.DEFINE_integer("seed", 0, "Closed loop: first episode seed of every suite.")
