@@ -21,9 +21,11 @@ import pathlib
 ROWS = {"ecot": "bridge_ecot.py", "naive": "naive_cot.py", "baseline": "openvla_bridge.py"}
 WORLD_ROOT = "data/recipe_world"
 WORLD_EPISODES = 720
-# Longest row each layout needs on this world, prompt + chain + 7 action tokens (measured: ECoT
-# rows p95 183, max 201 tokens; naive rows max 108); rows past it would be dropped with a warning.
-MAX_TOKENS = {"ecot": 272, "naive": 144, "baseline": 128}
+# Longest row each layout needs on this world, prompt + chain + 7 action tokens (measured in
+# session 6 with the digit-level tokenizer: ECoT rows median 233, p95 260, max 275 tokens; naive
+# rows max 108). A longer ECoT row would lose its last chain tags (the loader warns): at the 272
+# the session 3-5 rows trained with, 4 of 26,592 rows did.
+MAX_TOKENS = {"ecot": 288, "naive": 144, "baseline": 128}
 
 
 def _paper_config(row: str):

@@ -175,7 +175,7 @@ def test_metrics_rows_past_the_resumed_step_are_dropped(tmp_path):
     assert drop_records_after(str(path), 4) == 0 and drop_records_after(str(tmp_path / "none.jsonl"), 0) == 0
 
 
-def test_token_budget_that_drops_every_row_is_an_error_and_most_rows_a_warning(capsys):
+def test_token_budget_that_drops_every_row_is_an_error_and_most_rows_or_any_cut_chain_a_warning(capsys):
     import jax.numpy as jnp
 
 
@@ -192,5 +192,7 @@ def test_token_budget_that_drops_every_row_is_an_error_and_most_rows_a_warning(c
     _check_token_budget(LoaderCounters(robot_rows=12, vlm_rows=4, dropped=5, truncations=4), supervised, config)
     assert "WARNING: config.data.max_tokens=8 is too small for most rows: of the first 16 rows, 5 were dropped" in capsys.readouterr().err
     _check_token_budget(LoaderCounters(robot_rows=12, vlm_rows=4, truncations=2), supervised, config)
+    assert "WARNING: config.data.max_tokens=8 cuts reasoning chains: of the first 16 rows" in capsys.readouterr().err
+    _check_token_budget(LoaderCounters(robot_rows=12, vlm_rows=4, vlm_truncations=1), supervised, config)
     assert capsys.readouterr().err == ""
 

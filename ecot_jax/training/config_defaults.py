@@ -175,7 +175,10 @@ def apply_variant(config: ml_collections.ConfigDict, variant: str | None, *,
             data.vlm_json = f"{SYNTHETIC_ROOT}/vlm/llava_synthetic.json"
             data.vlm_image_root = f"{SYNTHETIC_ROOT}/vlm/images"
         data.global_batch_size = 16
-        data.max_tokens = min(data.max_tokens, 256)  # the longest synthetic ECoT rows are ~180 tokens
+        # The longest ECoT rows of the synthetic worlds (digit-level numbers) are 267-275 tokens. A
+        # row past the budget loses its last chain tags in training (GRIPPER POSITION first): at 256,
+        # 15.7% of the default world's rows did, and the main job learned to skip that tag.
+        data.max_tokens = min(data.max_tokens, 288)
         data.shuffle_buffer = 1000
         data.num_threads = 2
         # A 64-wide model from scratch in 200 steps: a high peak rate, cosine-decayed so the

@@ -210,11 +210,18 @@ def _check_token_budget(counters, batch: dict, config: ml_collections.ConfigDict
         raise TokenBudgetError(
             f"config.data.max_tokens={max_tokens} is too small: {what} ({counts}), so the run would train "
             f"{'on nothing' if supervised == 0 else 'no actions'}. Raise --config.data.max_tokens (the synthetic "
-            "rows need about 180 tokens).")
+            "worlds' ECoT rows need up to ~275 tokens).")
     cut = counters.dropped + counters.truncations + counters.vlm_truncations
     if cut > TOKEN_BUDGET_WARN_FRACTION * rows:
         print(f"WARNING: config.data.max_tokens={max_tokens} is too small for most rows: {counts}. Raise "
               "--config.data.max_tokens unless this is intended.", file=sys.stderr, flush=True)
+    elif counters.truncations:
+        # Even a few: a cut chain loses its last tags (GRIPPER POSITION first), and the policy learns
+        # to leave them out. At 256 tokens, 15.7% of the default world's chains were cut and the main
+        # job's chains then skipped GRIPPER POSITION in 31% of frames (docs/results.md section 2).
+        print(f"WARNING: config.data.max_tokens={max_tokens} cuts reasoning chains: {counts}. A cut chain "
+              "loses its last tags and the policy learns to skip them; raise --config.data.max_tokens.",
+              file=sys.stderr, flush=True)
 
 
 def _copy_init_extras(config: ml_collections.ConfigDict, checkpointer: Checkpointer) -> None:
