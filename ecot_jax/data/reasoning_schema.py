@@ -23,6 +23,15 @@ GRIPPER_POINTS_READ = 5
 _SHOWN = 60
 
 
+def gripper_position_entries(pixels) -> list[list[int]]:
+    """Pixel points f[T, 2] as a record's `gripper_position` holds them: `[u, v]`, rounded to integers.
+
+    >>> gripper_position_entries([[10.4, 2.6], [3.5, 7.0]])
+    [[10, 3], [4, 7]]
+    """
+    return [[int(round(float(u))), int(round(float(v)))] for u, v in pixels]
+
+
 def _short(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= _SHOWN else text[:_SHOWN] + "..."

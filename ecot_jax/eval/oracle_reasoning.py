@@ -35,6 +35,7 @@ from typing import Sequence
 import numpy as np
 
 from ecot_jax.client.protocols import Observation, PolicyAct
+from ecot_jax.data.reasoning_schema import GRIPPER_POINTS_READ, gripper_position_entries
 from ecot_jax.data.synthetic.reasoning import reasoning_for_step
 from ecot_jax.labeling.primitives import WINDOW, movement_primitives
 from ecot_jax.sim import dynamics
@@ -44,19 +45,9 @@ from ecot_jax.sim.render import visible_boxes
 from ecot_jax.text.chains import build_chain, get_layout
 
 ORACLE_SCOPES = ("chain", "high_level")
-# Steps the expert acts ahead: the movement primitive of a step looks WINDOW states ahead and the
-# released layout lists 5 gripper points (the step's and the next 4).
-HORIZON = max(WINDOW, 5) + 1
-
-
-def _shadowed(env: TabletopEnv, shadows: dict) -> Expert:
-    """The expert following `env`'s current episode, created at the episode's first step."""
-    key = id(env)
-    episode, expert = shadows.get(key, (None, None))
-    if episode != env.episode:
-        expert = Expert(env.task, env.seed)
-        shadows[key] = (env.episode, expert)
-    return expert
+# Steps the expert acts ahead: the movement primitive of a step looks WINDOW states ahead, and a
+# chain lists at most GRIPPER_POINTS_READ gripper points (the step's and the next ones).
+HORIZON = max(WINDOW, GRIPPER_POINTS_READ) + 1
 
 
 def look_ahead(expert: Expert, state: dynamics.SimState, horizon: int = HORIZON) -> tuple[np.ndarray, list[str], Expert]:
@@ -84,8 +75,7 @@ def true_chain(env: TabletopEnv, expert: Expert, layout: str = "released") -> tu
     view, objects = render_state(main_camera, env.state, labels=True)
     boxes = visible_boxes(view.labels, view.silhouette_area, objects)
     pixels = main_camera.project(states[:, :3])
-    features = {"gripper_position": [[int(round(float(u))), int(round(float(v)))] for u, v in pixels],
-                "bboxes": [boxes]}
+    features = {"gripper_position": gripper_position_entries(pixels), "bboxes": [boxes]}
     target, container = env.task.target, env.task.container
     # float32, as the dataset records the state: the expert's whole 1-3 cm steps sit exactly on the
     # primitives' 3 cm threshold, where the rounding decides the label.
@@ -100,12 +90,15 @@ class OracleReasoner:
     def __init__(self, envs: Sequence[TabletopEnv], layout: str = "released"):
         self.envs = list(envs)
         self.layout = get_layout(layout).name
-        self._shadows: dict = {}
+        self._shadows: dict[int, tuple[int, Expert]] = {}  # slot -> (its env's episode, the shadowing expert)
 
     def chain(self, slot: int) -> str:
         env = self.envs[slot]
-        text, advanced = true_chain(env, _shadowed(env, self._shadows), self.layout)
-        self._shadows[id(env)] = (env.episode, advanced)
+        episode, expert = self._shadows.get(slot, (None, None))
+        if episode != env.episode:  # a new episode: a fresh expert shadows it from its first step
+            expert = Expert(env.task, env.seed)
+        text, advanced = true_chain(env, expert, self.layout)
+        self._shadows[slot] = (env.episode, advanced)
         return text
 
 

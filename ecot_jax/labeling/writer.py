@@ -24,6 +24,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from ecot_jax.data.reasoning_schema import gripper_position_entries
 from ecot_jax.fileio import atomic_path
 from ecot_jax.labeling.errors import OutputMismatchError
 
@@ -46,8 +47,7 @@ def episode_record(episode, *, moves: Sequence[str], gripper_points, bboxes: Seq
                          f"{len(moves)} moves, {len(bboxes)} box lists, {len(xyz)} states")
     points = None
     if gripper_points is not None:
-        points = _by_raw_step(episode.raw_steps, [[int(round(float(u))), int(round(float(v)))]
-                                                  for u, v in gripper_points])
+        points = _by_raw_step(episode.raw_steps, gripper_position_entries(gripper_points))
     features = {
         "state_3d": _by_raw_step(episode.raw_steps, [[round(float(c), 6) for c in p[:3]] for p in xyz]),
         "move_primitive": _by_raw_step(episode.raw_steps, list(moves)),

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ecot_jax.data.reasoning_schema import gripper_position_entries
 from ecot_jax.sim.expert import Episode
 from ecot_jax.labeling.primitives import movement_primitives
 
@@ -93,7 +94,7 @@ def episode_record(episode: Episode, *, file_path: str, episode_id: int,
     features = {
         "state_3d": [[round(float(v), 6) for v in s[:3]] for s in episode.states],
         "move_primitive": moves,
-        "gripper_position": [[int(round(float(u))), int(round(float(v)))] for u, v in gripper_pixels],
+        "gripper_position": gripper_position_entries(gripper_pixels),
         "bboxes": bboxes,
     }
     metadata = {"episode_id": str(episode_id), "file_path": file_path, "n_steps": steps,
