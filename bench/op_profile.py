@@ -3,6 +3,7 @@ op charged to the model code that emitted it (its HLO `op_name`), forward and ba
 
     python bench/op_profile.py --what train --model small --batch_size 4      # bench/train.py's step
     python bench/op_profile.py --what decode --model mini --batch 8           # the Sampler's token loop
+    python bench/op_profile.py --what speculate --model mini --batch 1 --chunk 16   # its verify loop
     python bench/op_profile.py --what train --model tiny --batch_size 2 --text_len 16 --calls 1 --json
 
 The program is compiled and warmed up, then `--calls` calls run under `jax.profiler`; every XLA
@@ -45,7 +46,7 @@ _CONTROL_FLOW = re.compile(r"^(while|cond|conditional|call)(\.\d+)?$")
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--what", choices=("train", "decode"), default="train")
+    parser.add_argument("--what", choices=("train", "decode", "speculate"), default="train")
     parser.add_argument("--model", default="small")
     parser.add_argument("--calls", type=int, default=3, help="profiled calls (after 2 warm-up calls)")
     parser.add_argument("--depth", type=int, default=3, help="module path parts per group")
@@ -59,6 +60,9 @@ def parse_args(argv=None):
     decode = parser.add_argument_group("--what decode (random weights, EOS never chosen)")
     decode.add_argument("--batch", type=int, default=8)
     decode.add_argument("--new_tokens", type=int, default=64)
+    decode.add_argument("--chunk", type=int, default=16,
+                        help="--what speculate: tokens per verify pass; the draft is the greedy answer itself, "
+                             "so every pass is this wide and accepts all of it")
     return parser.parse_args(argv)
 
 
@@ -114,6 +118,12 @@ def build_program(args):
     rng = np.random.default_rng(0)
     prompts = [[cfg.bos_token_id] + rng.integers(3, cfg.base_vocab_size, 20 + (7 * b) % 13).tolist() for b in range(args.batch)]
     images = rng.integers(0, 256, (args.batch, cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
+    if args.what == "speculate":
+        answer = sampler(prompts, images)
+        drafts = [answer.row(b) for b in range(args.batch)]
+        return (lambda: sampler(prompts, images, drafts=drafts, draft_chunk=args.chunk)), \
+            (f"Sampler: prefill + verify passes of {args.chunk} tokens over an exact draft of {args.new_tokens}, "
+             f"{args.model}, batch {args.batch} (ragged prompts), float32")
     return (lambda: sampler(prompts, images)), \
         f"Sampler: prefill + {args.new_tokens} decode steps, {args.model}, batch {args.batch} (ragged prompts), float32"
 

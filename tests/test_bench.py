@@ -80,7 +80,7 @@ def test_bench_docstring_examples_pass(script):
     run(["-m", "doctest", BENCH / script], cwd=BENCH)  # exits non-zero when an example fails
 
 
-def test_op_profile_charges_train_and_decode_ops_to_model_code():
+def test_op_profile_charges_train_decode_and_verify_ops_to_model_code():
     train = json.loads(run([BENCH / "op_profile.py", "--what", "train", "--model", "tiny", "--batch_size", "2",
                             "--text_len", "16", "--calls", "1", "--json"]).stdout)
     groups = {row["group"]: row["ms"] for row in train["groups"]}
@@ -94,6 +94,10 @@ def test_op_profile_charges_train_and_decode_ops_to_model_code():
     groups = {row["group"] for row in decode["groups"]}
     assert "forward VLA.prefill/llm.hidden_states" in groups and "forward VLA.decode_step/llm.hidden_states" in groups
     assert not any(group.startswith("backward") for group in groups)
+    verify = json.loads(run([BENCH / "op_profile.py", "--what", "speculate", "--model", "tiny", "--batch", "2",
+                             "--new_tokens", "8", "--chunk", "4", "--calls", "1", "--depth", "2", "--json"]).stdout)
+    groups = {row["group"] for row in verify["groups"]}  # the verify loop's passes run VLA.decode_chunk
+    assert "forward VLA.decode_chunk/llm.hidden_states" in groups and "verify passes of 4 tokens" in verify["what"]
 
 
 def test_gpu_check_dry_run():

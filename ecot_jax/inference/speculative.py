@@ -118,22 +118,34 @@ class DraftVerifier:
         def has_proposals(s: DraftState) -> jax.Array:
             return jnp.any(active(s) & (s.ptr >= 0) & (s.ptr < draft_lengths))
 
-        def body(s: DraftState, window: int | None) -> DraftState:
-            widths = (1, self.chunk) if self.narrow >= self.chunk else (1, self.narrow, self.chunk)
-            branches = [lambda s, w=w: self._pass(s, drafts, draft_lengths, active(s), rule, budget, w, window)
-                        for w in widths]
-            choice = jnp.where(has_proposals(s), jnp.where(s.wide, len(widths) - 1, 1), 0)
-            return self._realign(jax.lax.switch(choice, branches, s), drafts, draft_lengths)
+        widths = (1, self.chunk) if self.narrow >= self.chunk else (1, self.narrow, self.chunk)
+
+        def width_index(s: DraftState) -> jax.Array:
+            """Which of `widths` the next pass uses: 1 token when no live row has a proposal."""
+            return jnp.where(has_proposals(s), jnp.where(s.wide, len(widths) - 1, 1), 0)
 
         # One loop per attention window (`Sampler`'s `attention_windows`): each runs while every
-        # live row's next pass writes inside it.
+        # live row's next pass writes inside it. Inside it, one loop per pass width, each running
+        # while its width is the one to use; not a `lax.switch` over the widths, whose branches
+        # XLA on CPU hands copies of every cache buffer each pass (a third of a pass's time).
         windows = tuple(windows or (None,))
         for window in windows:
             def fits(s, window=window):
                 if window is None or window == windows[-1]:
                     return jnp.any(active(s))
                 return jnp.any(active(s)) & (jnp.max(jnp.where(active(s), s.cache.index, 0)) + self.chunk <= window)
-            state = jax.lax.while_loop(fits, lambda s, window=window: body(s, window), state)
+
+            def run_widths(s, window=window):
+                for index, width in enumerate(widths):
+                    s = jax.lax.while_loop(
+                        lambda s, index=index: fits(s) & (width_index(s) == index),
+                        lambda s, width=width: self._realign(
+                            self._pass(s, drafts, draft_lengths, active(s), rule, budget, width, window),
+                            drafts, draft_lengths),
+                        s)
+                return s
+
+            state = jax.lax.while_loop(fits, run_widths, state)
         final = state
         stats = {"passes": final.passes, "chunk_passes": final.chunk_passes, "accepted": final.accepted,
                  "proposed": final.proposed}
