@@ -1,6 +1,7 @@
 """Evaluation metrics on hand-built frames, and eval.py end to end on a random-weight checkpoint
 over a small synthetic world (real TFDS builds + reasoning JSON)."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -73,6 +74,18 @@ def test_accumulator_perfect_and_wrong_predictions():
     broken = generation("TASK: t PLAN: p", truth.normalized_action)
     acc.add(truth, broken, TOKENS.encode(truth.normalized_action))
     assert acc.summary()["chain_parse_failure_rate"] == pytest.approx(1 / 3)
+
+
+def test_first_problems_tell_an_answer_that_stopped_early_from_one_that_ran_out_of_tokens():
+    truth = frame()
+    acc = EvalAccumulator("released", encode=lambda s: [ord(c) for c in s], unnormalize=lambda a: a)
+    stopped = dataclasses.replace(generation("TASK: t PLAN: p", truth.normalized_action), text="TASK: t PLAN: p MOVE: stop",
+                                  parsed=parse_chain("TASK: t PLAN: p MOVE: stop", "released"), action_valid=False)
+    cut = dataclasses.replace(stopped, finished=False)
+    for answer in (stopped, stopped, cut):
+        acc.add(truth, answer, TOKENS.encode(truth.normalized_action))
+    assert acc.summary()["chain_first_problems"] == {"the answer ended (EOS) before ACTION:": 2,
+                                                     "no ACTION: within the token budget (no EOS)": 1}
 
 
 def test_render_frame_and_gif(tmp_path):

@@ -189,7 +189,7 @@ def test_parser_on_truncated_and_malformed_output():
             assert any("ACTION" in p for p in parsed.problems) or not parsed.tags
     parsed = parse_chain(full[:full.index(" MOVE REASONING:")])
     assert parsed.subtask == "Grab the spoon." and parsed.objects == [("a towel", (10, 20, 60, 80)), ("the spoon", (70, 75, 90, 95))]
-    assert parsed.move is None and "no ACTION: tag (truncated output?)" in parsed.problems
+    assert parsed.move is None and "no ACTION: tag" in parsed.problems
 
     bad = parse_chain("junk TASK: a TASK: b VISIBLE OBJECTS: cup [1, 2, 3] GRIPPER POSITION: [1, 2, 3] PLAN: p ACTION: x")
     assert bad.task == "a" and bad.plan == "p" and bad.gripper == [(1, 2)] and bad.objects == []

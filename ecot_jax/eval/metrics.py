@@ -80,15 +80,20 @@ def token_accuracy(predicted_ids: Sequence[int], truth_ids: Sequence[int]) -> fl
     return hits / len(truth_ids)
 
 
-def first_problem(parsed: ParsedChain, layout: str) -> str | None:
+def first_problem(parsed: ParsedChain, layout: str, finished: bool | None = None) -> str | None:
     """What went wrong first in a chain, as a category that counts across frames (numbers and
     quoted text removed), or None for a chain that parses: no parse problem and every tag of the
-    layout present (a chain that fails is one with a first problem).
+    layout present (a chain that fails is one with a first problem). `finished` (the generation
+    ended with EOS, if known) says which way an answer without ACTION: went wrong.
 
     >>> first_problem(parse_chain("TASK: a PLAN: b TASK: c"), "released")
     'duplicate tag TASK: ignored'
     >>> first_problem(parse_chain("TASK: a GRIPPER POSITION: [1, 2, 3]"), "released")
     'GRIPPER POSITION: odd number of coordinates (N); last one ignored'
+    >>> first_problem(parse_chain("TASK: a MOVE: stop"), "released", finished=True)
+    'the answer ended (EOS) before ACTION:'
+    >>> first_problem(parse_chain("TASK: a MOVE: stop"), "released", finished=False)
+    'no ACTION: within the token budget (no EOS)'
     """
     problems = list(parsed.problems)
     missing = [t.value for t in get_layout(layout).tags if t not in parsed.raw]
@@ -96,6 +101,10 @@ def first_problem(parsed: ParsedChain, layout: str) -> str | None:
         problems.append(f"missing tags: {missing}")
     if not problems:
         return None
+    if problems[0] == "no ACTION: tag" and finished is not None:
+        # A model that stops early and one that runs on fail differently (session 6 read the
+        # first as the second from the parser's words alone).
+        return "the answer ended (EOS) before ACTION:" if finished else "no ACTION: within the token budget (no EOS)"
     return re.sub(r"\d+", "N", re.split(r": '|: \"", problems[0])[0])[:100]
 
 
@@ -131,7 +140,7 @@ class EvalAccumulator:
         if self.layout == "none" or not frame.chain:
             return frame_metrics
         parsed, truth = generation.parsed, parse_chain(frame.chain)
-        problem = first_problem(parsed, self.layout)
+        problem = first_problem(parsed, self.layout, finished=bool(generation.finished))
         failed = problem is not None
         self.failures.append(failed)
         if failed:

@@ -347,7 +347,7 @@ def parse_chain(text: str, layout: str | Layout | None = None) -> ParsedChain:
             setattr(result, RECORD_KEYS[tag], content)
     result.tags = tuple(seen)
     if Tag.ACTION not in result.raw:
-        problems.append("no ACTION: tag (truncated output?)")
+        problems.append("no ACTION: tag")
     elif not result.action_text:
         problems.append("ACTION: is followed by no action tokens")
     if layout is not None:
