@@ -70,9 +70,9 @@ def prepare_image(image: np.ndarray, size: int) -> np.ndarray:
     """
     image = check_image(image)
     if image.shape[:2] != (size, size):
-        from ecot_jax.data.transforms import resize_image  # TensorFlow: only when a resize is needed
+        from ecot_jax.data.transforms import resize_frames  # TensorFlow: only when a resize is needed
 
-        image = resize_image(image, size).numpy()
+        image = resize_frames(image, size)
     return image
 
 
@@ -89,10 +89,10 @@ def prepare_images(images: Sequence[np.ndarray], size: int) -> np.ndarray:
         else:
             by_shape.setdefault(image.shape, []).append(row)
     if by_shape:
-        from ecot_jax.data.transforms import resize_image
+        from ecot_jax.data.transforms import resize_frames
 
         for rows in by_shape.values():
-            out[rows] = resize_image(np.stack([checked[r] for r in rows]), size).numpy()
+            out[rows] = resize_frames(np.stack([checked[r] for r in rows]), size)
     return out
 
 

@@ -80,9 +80,9 @@ def resize_square(image: np.ndarray, size: int | None) -> np.ndarray:
     image = np.ascontiguousarray(image, dtype=np.uint8)
     if size is None or image.shape[:2] == (size, size):
         return image
-    from ecot_jax.data.transforms import resize_image  # TensorFlow: only when a resize is asked for
+    from ecot_jax.data.transforms import resize_frames  # TensorFlow: only when a resize is asked for
 
-    return resize_image(image, int(size)).numpy()
+    return resize_frames(image, int(size))
 
 
 def checked_action(action: np.ndarray) -> np.ndarray | None:
