@@ -12,7 +12,9 @@ time reports that and the others still run; memory is freed in between):
    params needs ~120 GB, so the LLM keeps `--llm_depth` of its 32 layers (default 12; both towers
    whole); MFU = model FLOPs (`training.flops`) / step time / the vendor bf16 peak.
 2. `decode`: bf16 decode ms/token at `7b` (all 32 layers, batch 1, text prompt of 32 tokens, EOS
-   disabled), with the sampler's `split_layers` on and off.
+   disabled), with the sampler's `split_layers` on and off; then batch 8 (ragged prompts, the
+   sampler's default `split_layers`) against batch 1: rows decoded per second, the batching
+   target (>= 4x at batch 8) that a 2-core CPU cannot show (docs/results.md section 4).
 3. `speculative`: the speculative decode at `7b` against every-step decoding on a synthetic draft
    of known acceptance: the model's own greedy answer with every `k`-th token replaced (k = inf:
    the exact answer; the verifier then accepts all of it). Reports decode speed-ups and whether
@@ -49,7 +51,7 @@ class Shapes:
 
 
 GPU = Shapes("7b", 12, None, batch=8, text_len=64, prompt_tokens=32, new_tokens=128, spec_new_tokens=256,
-             time_box_s={"train": 240, "decode": 170, "speculative": 150})
+             time_box_s={"train": 230, "decode": 190, "speculative": 140})
 # CI boxes are generous: a loaded 2-core runner compiles slowly; two timed calls per measurement.
 DRY = Shapes("tiny", None, 56, batch=2, text_len=16, prompt_tokens=8, new_tokens=8, spec_new_tokens=24,
              time_box_s={"train": 900, "decode": 900, "speculative": 900}, max_runs=2)
@@ -164,6 +166,8 @@ def _decode_setup(shapes: Shapes):
 
 
 def part_decode(shapes: Shapes, budget_s: float) -> dict:
+    import numpy as np
+
     from ecot_jax.inference.sampler import Sampler
 
     start = time.perf_counter()
@@ -174,11 +178,25 @@ def part_decode(shapes: Shapes, budget_s: float) -> dict:
         sampler([prompt], image, has_image)  # compile
         left = budget_s - (time.perf_counter() - start)
         runs = []
-        _timed_loop(lambda: runs.append(sampler([prompt], image, has_image)), max(1.0, left * (0.4 if split else 0.8)),
+        _timed_loop(lambda: runs.append(sampler([prompt], image, has_image)), max(1.0, left * (0.3 if split else 0.5)),
                     max_runs=shapes.max_runs)
         ms = [1e3 * r.decode_s / (shapes.new_tokens - 1) for r in runs]
         out[f"split_layers_{'on' if split else 'off'}"] = {"ms_per_token": _median(ms), "runs": len(ms),
                                                            "ms_per_token_all": ms}
+    # Batched decode: `shapes.batch` ragged prompts in one call, with the sampler's default
+    # split_layers (what ECoTPolicy and the server run), against that setting's batch-1 number.
+    sampler = Sampler(model, params, max_new_tokens=shapes.new_tokens)
+    one_row = out[f"split_layers_{'on' if sampler.split_layers else 'off'}"]["ms_per_token"]
+    prompts = [prompt[: len(prompt) - (3 * row) % 7] for row in range(shapes.batch)]
+    images, flags = np.repeat(image, shapes.batch, axis=0), np.repeat(has_image, shapes.batch, axis=0)
+    sampler(prompts, images, flags)  # compile
+    runs = []
+    _timed_loop(lambda: runs.append(sampler(prompts, images, flags)),
+                max(1.0, budget_s - (time.perf_counter() - start)), max_runs=shapes.max_runs)
+    many_rows = _median([1e3 * r.decode_s / (shapes.new_tokens - 1) for r in runs])
+    out["batched"] = {"batch": shapes.batch, "split_layers": sampler.split_layers, "ms_per_step_batch_1": one_row,
+                      "ms_per_step": many_rows, "runs": len(runs),
+                      "rows_per_s_vs_batch_1": shapes.batch * one_row / many_rows}
     return out
 
 

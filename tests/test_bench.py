@@ -109,6 +109,9 @@ def test_gpu_check_dry_run():
     train, decode, spec = (report["parts"][k] for k in ("train", "decode", "speculative"))
     assert 0 < train["mfu"] and train["step_s"] > 0
     assert decode["split_layers_on"]["ms_per_token"] > 0 and decode["split_layers_off"]["ms_per_token"] > 0
+    assert decode["batched"]["batch"] == 2 and decode["batched"]["split_layers"]  # params on CPU: split
+    assert decode["batched"]["ms_per_step_batch_1"] == decode["split_layers_on"]["ms_per_token"]
+    assert decode["batched"]["ms_per_step"] > 0 and decode["batched"]["rows_per_s_vs_batch_1"] > 0
     exact, wrong = spec["drafts"]["exact"], spec["drafts"]["every_8th_wrong"]
     assert spec["identical"] and exact["accepted"] >= wrong["accepted"]
     assert spec["answer_tokens"] < 3 or exact["accepted"] > 0  # an exact draft is accepted
