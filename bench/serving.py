@@ -68,7 +68,9 @@ def run_in_process(args) -> dict:
     from ecot_jax.inference.generation import high_level_prefix
     from ecot_jax.inference.policy import ECoTPolicy
 
-    policy = ECoTPolicy.from_checkpoint(args.checkpoint, max_new_tokens=args.max_new_tokens, unnorm_key=args.unnorm_key)
+    # "auto" (float32 on CPU), as the server and the evals run: not a bf16 checkpoint's own dtype.
+    policy = ECoTPolicy.from_checkpoint(args.checkpoint, max_new_tokens=args.max_new_tokens, unnorm_key=args.unnorm_key,
+                                        dtype="auto")
     generator = policy.generator
     rows = max(args.sizes)
     images, instructions = sim_observations(rows) if args.sim_frames else observations(rows, generator.image_size)

@@ -32,8 +32,8 @@ def test_kv_cache_unstacked_round_trip():
     cache = cache.replace(k=jnp.arange(cache.k.size, dtype=jnp.float32).reshape(cache.k.shape))
     split = cache.unstacked()
     assert split.is_unstacked and not cache.is_unstacked and split.size == cache.size == 5
-    assert [k.shape for k in split.k] == [(1, 2, 5, 2, 4)] * 3
-    np.testing.assert_array_equal(split.k[1][0], cache.k[1])
+    assert [k.shape for k in split.k] == [(2, 2, 5, 4)] * 3  # per layer [B, KV, C, hd]
+    np.testing.assert_array_equal(split.k[1], cache.k[1])
     np.testing.assert_array_equal(split.stacked().k, cache.k)
     assert split.unstacked() is split and cache.stacked() is cache
 

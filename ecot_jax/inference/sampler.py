@@ -210,18 +210,15 @@ class Sampler:
             return new_logits.astype(jnp.float32), new_cache
 
         def body(s: SamplingState, window: int) -> SamplingState:
-            def keep(token, cache):
-                return s.logits, cache
-
             chosen = rule(s.logits, jax.random.fold_in(s.rng, s.step))
             token = jnp.where(s.done, self.pad_id, chosen)
             logprob = jnp.take_along_axis(jax.nn.log_softmax(s.logits, axis=-1), token[:, None], axis=-1)[:, 0]
             logprob = jnp.where(s.done, 0.0, logprob)
             done = s.done | (token == self.eos_id)
             step = s.step + 1
-            # Skip the model call after the last token: its logits would never be used.
-            more = (step < max_new_tokens) & ~jnp.all(done)
-            new_logits, cache = jax.lax.cond(more, lambda t, c: decode(t, c, window), keep, token, s.cache)
+            # The call after the last token is wasted (its logits are never used), but skipping it
+            # with a `lax.cond` made XLA on CPU copy every cache buffer into the branches each step.
+            new_logits, cache = decode(token, s.cache, window)
             return s.replace(
                 step=step,
                 tokens=s.tokens.at[:, s.step].set(token),
@@ -235,10 +232,13 @@ class Sampler:
         def cond(s: SamplingState) -> jax.Array:
             return (s.step < max_new_tokens) & ~jnp.all(s.done)
 
-        # One loop per attention window: each runs while the slot it writes next is inside it.
+        # One loop per attention window: each runs while the slot it writes next is inside it, over
+        # a cache of the window's size (grown between loops), so no step cuts its window out of a
+        # bigger buffer.
         windows = windows or (cache.size,)
         for window in windows:
             fits = (lambda s: cond(s) & (s.cache.index < window)) if window < windows[-1] else cond
+            state = state.replace(cache=state.cache.resized(window))
             state = jax.lax.while_loop(fits, lambda s, window=window: body(s, window), state)
         return state.tokens, state.logprobs, state.lengths, state.done
 

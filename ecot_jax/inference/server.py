@@ -360,7 +360,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="reasoning reuse: speculative = lossless draft verification of the previous chain")
     add("--freeze_every", type=int, default=5, help="steps between full chains with --reuse freeze")
     add("--max_new_tokens", type=int, default=None)
-    add("--dtype", default=None, help="compute dtype override, e.g. float32 on CPU")
+    add("--dtype", default="auto",
+        help="compute dtype: auto = float32 on a CPU backend, else the checkpoint's (as the evals); or a dtype")
     add("--batch_window_ms", type=float, default=5.0, help="how long a batch waits for more requests")
     add("--max_batch", type=int, default=32, help="most policy steps in one generator call")
     add("--max_sessions", type=int, default=256)

@@ -145,7 +145,7 @@ class DraftVerifier:
                         s)
                 return s
 
-            state = jax.lax.while_loop(fits, run_widths, state)
+            state = jax.lax.while_loop(fits, run_widths, state.replace(cache=state.cache.resized(window or state.cache.size)))
         final = state
         stats = {"passes": final.passes, "chunk_passes": final.chunk_passes, "accepted": final.accepted,
                  "proposed": final.proposed}

@@ -56,13 +56,18 @@ def unstack_layers(llm_params) -> tuple:
 
 
 def write_slots(buffer, new, layer, index):
-    """`new: [B, S, KV, hd]` written into `buffer: [L, B, C, KV, hd]` at layer `layer`, slots
+    """`new: [B, S, KV, hd]` written into `buffer: [L, B, KV, C, hd]` at layer `layer`, slots
     `[index, index + S)`: one shared `index: int32[]`, or one start per row (`int32[B]`, the
     speculative verifier's rows accept different numbers of draft tokens)."""
-    new = new.astype(buffer.dtype)
+    new = jnp.swapaxes(new.astype(buffer.dtype), 1, 2)  # [B, KV, S, hd]: head-major like the buffer
+    if buffer.ndim == 4:  # one layer's own buffer [B, KV, C, hd] (`KVCache.unstacked()`)
+        if jnp.ndim(index) == 0:
+            return jax.lax.dynamic_update_slice(buffer, new, (0, 0, index, 0))
+        write_one = lambda row, row_new, start: jax.lax.dynamic_update_slice(row, row_new, (0, start, 0))  # noqa: E731
+        return jax.vmap(write_one)(buffer, new, index)
     if jnp.ndim(index) == 0:
-        return jax.lax.dynamic_update_slice(buffer, new[None], (layer, 0, index, 0, 0))
-    write_row = lambda rows, row_new, start: jax.lax.dynamic_update_slice(rows, row_new[None], (layer, start, 0, 0))  # noqa: E731
+        return jax.lax.dynamic_update_slice(buffer, new[None], (layer, 0, 0, index, 0))
+    write_row = lambda rows, row_new, start: jax.lax.dynamic_update_slice(rows, row_new[None], (layer, 0, start, 0))  # noqa: E731
     return jax.vmap(write_row, in_axes=(1, 0, 0), out_axes=1)(buffer, new, index)
 
 
@@ -105,7 +110,7 @@ class LlamaAttention(nn.Module):
     @nn.compact
     def __call__(self, x, cos, sin, mask, cache_kv, layer, cache_index):
         """x: [B, S, D]; mask: bool[B, S, K] over the K keys (the S new ones, or the C cache slots);
-        cache_kv: every layer's (k, v) [L, B, C, KV, hd] or None; layer: int32[] index of this layer.
+        cache_kv: every layer's (k, v) [L, B, KV, C, hd] or None; layer: int32[] index of this layer.
         Returns (out [B, S, D], cache_kv with this layer's new keys written at slot cache_index)."""
         cfg = self.cfg
         batch, length, _ = x.shape
@@ -120,29 +125,37 @@ class LlamaAttention(nn.Module):
         q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
 
         if cache_kv is None:
-            keys, values = k, v
+            keys, values, slots = k, v, "bcnd"  # [B, S, KV, hd]: the new tokens attend to each other
         else:
             # Write only the new tokens into the full [L, ...] buffer (in place inside the scan
             # carry), then read this layer's slots back for attention.
             cache_k, cache_v = cache_kv
             cache_k = write_slots(cache_k, k, layer, cache_index)
             cache_v = write_slots(cache_v, v, layer, cache_index)
-            keys = jax.lax.dynamic_index_in_dim(cache_k, layer, axis=0, keepdims=False)
-            values = jax.lax.dynamic_index_in_dim(cache_v, layer, axis=0, keepdims=False)
+            if cache_k.ndim == 4:  # this layer's own buffer
+                keys, values = cache_k, cache_v
+            else:
+                keys = jax.lax.dynamic_index_in_dim(cache_k, layer, axis=0, keepdims=False)
+                values = jax.lax.dynamic_index_in_dim(cache_v, layer, axis=0, keepdims=False)
             cache_kv = (cache_k, cache_v)
             # An attention window (a mask over fewer slots than the cache, see `hidden_states`)
-            # reads only the first slots: XLA on CPU transposes every key/value slot it reads.
-            keys, values = keys[:, : mask.shape[-1]], values[:, : mask.shape[-1]]
+            # reads only the first slots (none are cut when the buffer is the window's size).
+            keys, values, slots = keys[:, :, : mask.shape[-1]], values[:, :, : mask.shape[-1]], "bncd"
 
         # GQA: query head h uses kv head h // group (Hugging Face's repeat_kv order).
         group = heads // kv_heads
         q = q.reshape(batch, length, kv_heads, group, head_dim)
-        logits = jnp.einsum("bqngd,bcnd->bngqc", q, keys.astype(self.dtype), preferred_element_type=jnp.float32)
+        # A head-major cache's keys ([B, KV, C, hd]) as the left operand: each head's slots are read
+        # as they lie, with no transposed copy of the cache.
+        if slots == "bcnd":
+            logits = jnp.einsum("bqngd,bcnd->bngqc", q, keys.astype(self.dtype), preferred_element_type=jnp.float32)
+        else:
+            logits = jnp.einsum("bncd,bqngd->bngqc", keys.astype(self.dtype), q, preferred_element_type=jnp.float32)
         logits = logits * head_dim**-0.5
         # A finite fill keeps fully masked rows (pad queries) finite instead of NaN.
         logits = jnp.where(mask[:, None, None, :, :], logits, jnp.finfo(jnp.float32).min)
         probs = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
-        out = jnp.einsum("bngqc,bcnd->bqngd", probs, values.astype(self.dtype)).reshape(batch, length, heads * head_dim)
+        out = jnp.einsum(f"bngqc,{slots}->bqngd", probs, values.astype(self.dtype)).reshape(batch, length, heads * head_dim)
         return dense(cfg.width, "o_proj")(out), cache_kv
 
 
@@ -170,7 +183,7 @@ class LlamaLayer(nn.Module):
 
     @nn.compact
     def __call__(self, carry, cos, sin, mask, cache_index):
-        """carry = (x [B, S, D], cache_kv (k, v) [L, B, C, KV, hd] or None, layer int32[])."""
+        """carry = (x [B, S, D], cache_kv (k, v) [L, B, KV, C, hd] or None, layer int32[])."""
         x, cache_kv, layer = carry
         cfg, dt, pdt = self.cfg, self.dtype, self.param_dtype
         h = RMSNorm(cfg.norm_eps, dt, pdt, name="input_layernorm")(x)
@@ -260,7 +273,7 @@ class Llama(nn.Module):
         return x, new_cache
 
     def _layer_by_layer(self, x, layer_params, layer_cache, cos, sin, mask, cache_index):
-        """The scanned stack unrolled over per-layer params and per-layer `[1, B, C, KV, hd]` caches."""
+        """The scanned stack unrolled over per-layer params and per-layer `[B, KV, C, hd]` caches."""
         cfg = self.config
         if len(layer_params) != cfg.depth or len(layer_cache[0]) != cfg.depth:
             raise ValueError(f"Llama: {len(layer_params)} layer params / {len(layer_cache[0])} cache layers "
@@ -268,7 +281,7 @@ class Llama(nn.Module):
         layer = LlamaLayer(cfg, self._dtype, resolve_dtype(self.param_dtype), parent=None)
         new_k, new_v = [], []
         for params, k, v in zip(layer_params, *layer_cache):
-            # Each layer's cache is its own [1, ...] buffer, so it is always "layer 0" of it.
+            # Each layer's cache is its own [B, KV, C, hd] buffer.
             (x, (k, v), _), _ = layer.apply({"params": params}, (x, (k, v), jnp.zeros((), jnp.int32)),
                                             cos, sin, mask, cache_index)
             new_k.append(k)
