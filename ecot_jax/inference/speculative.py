@@ -145,7 +145,9 @@ class DraftVerifier:
                         s)
                 return s
 
-            state = jax.lax.while_loop(fits, run_widths, state.replace(cache=state.cache.resized(window or state.cache.size)))
+            # A buffer of the window's size: no pass slices its window out of a bigger cache.
+            state = state.replace(cache=state.cache.resized(window or state.cache.size))
+            state = jax.lax.while_loop(fits, run_widths, state)
         final = state
         stats = {"passes": final.passes, "chunk_passes": final.chunk_passes, "accepted": final.accepted,
                  "proposed": final.proposed}

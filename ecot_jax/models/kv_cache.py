@@ -11,10 +11,11 @@ so left- or right-padding both work), and every decode step writes one token per
 Keys and values are head-major (`[L, B, KV, C, hd]`): attention's two products then read each
 head's slots as they lie, where a slot-major buffer had XLA on CPU transpose every layer's cache
 for every decode step. A decode loop splits `k` and `v` per layer once (`unstacked()`: tuples of
-`[B, KV, C, hd]`, so no step copies a layer out of the stacked buffer, and with no length-1 layer
-axis, which XLA on CPU would fuse into the write and then copy the buffer to keep it in place) and joins them back with
-`stacked()`; `resized(n)` gives a buffer of n slots (a loop over a growing attention window
-attends to all of a window-sized buffer, so no step slices the window out of a bigger one):
+`[B, KV, C, hd]`) and joins them back with `stacked()`. Per-layer buffers mean no step copies a
+layer out of the stacked one; having no length-1 layer axis matters too (XLA on CPU fuses the
+write into a bitcast of a `[1, ...]` buffer and then copies it to keep the write in place).
+`resized(n)` gives a buffer of n slots: a loop over a growing attention window attends to all of
+a window-sized buffer, so no step slices the window out of a bigger one.
 
 >>> split = cache.unstacked()
 >>> len(split.k), split.k[0].shape, split.size, split.stacked().k.shape
