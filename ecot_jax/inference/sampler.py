@@ -304,10 +304,11 @@ class Sampler:
             attention_windows(length + (0 if text_only else self.num_patches), cache_size, self.min_window)
 
         start = time.perf_counter()
+        # The prompt fills a cache of the first window's size; the decode loops grow it (`KVCache.resized`).
         if text_only:
-            logits, cache = self._prefill(self.params, tokens, mask, None, None, cache_size=cache_size)
+            logits, cache = self._prefill(self.params, tokens, mask, None, None, cache_size=windows[0])
         else:
-            logits, cache = self._prefill(self.params, tokens, mask, images, has_image, cache_size=cache_size)
+            logits, cache = self._prefill(self.params, tokens, mask, images, has_image, cache_size=windows[0])
         jax.block_until_ready(logits)
         prefilled = time.perf_counter()
         stats = {}

@@ -31,6 +31,9 @@ import jax
 import jax.numpy as jnp
 
 
+SLOT_AXIS = -2  # of k and v, stacked [L, B, KV, C, hd] or per layer [B, KV, C, hd]
+
+
 @flax.struct.dataclass
 class KVCache:
     k: jax.Array  # [L, B, KV, C, hd] (compute dtype); `unstacked()`: L arrays [B, KV, C, hd]
@@ -56,7 +59,7 @@ class KVCache:
 
     @property
     def size(self) -> int:
-        return self.k[0].shape[2] if self.is_unstacked else self.k.shape[3]
+        return (self.k[0] if self.is_unstacked else self.k).shape[SLOT_AXIS]
 
     def unstacked(self) -> KVCache:
         """`k`, `v` as tuples of per-layer `[B, KV, C, hd]` arrays (a no-op if already split)."""
@@ -86,6 +89,6 @@ class KVCache:
             return jnp.pad(x, widths)
 
         def fit_kv(x):
-            return tuple(fit(layer, 2) for layer in x) if isinstance(x, tuple) else fit(x, 3)
+            return tuple(fit(layer, SLOT_AXIS) for layer in x) if isinstance(x, tuple) else fit(x, SLOT_AXIS)
 
         return self.replace(k=fit_kv(self.k), v=fit_kv(self.v), valid=fit(self.valid, 1))
