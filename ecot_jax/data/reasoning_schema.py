@@ -32,6 +32,15 @@ def gripper_position_entries(pixels) -> list[list[int]]:
     return [[int(round(float(u))), int(round(float(v)))] for u, v in pixels]
 
 
+def state_3d_entries(states) -> list[list[float]]:
+    """States f[T, >=3] as a record's `state_3d` holds them: the xyz, rounded to 6 decimals.
+
+    >>> state_3d_entries([[0.1234567, 2.0, -0.5, 9.0]])
+    [[0.123457, 2.0, -0.5]]
+    """
+    return [[round(float(c), 6) for c in state[:3]] for state in states]
+
+
 def _short(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= _SHOWN else text[:_SHOWN] + "..."

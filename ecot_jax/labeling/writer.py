@@ -24,7 +24,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from ecot_jax.data.reasoning_schema import gripper_position_entries
+from ecot_jax.data.reasoning_schema import gripper_position_entries, state_3d_entries
 from ecot_jax.fileio import atomic_path
 from ecot_jax.labeling.errors import OutputMismatchError
 
@@ -49,7 +49,7 @@ def episode_record(episode, *, moves: Sequence[str], gripper_points, bboxes: Seq
     if gripper_points is not None:
         points = _by_raw_step(episode.raw_steps, gripper_position_entries(gripper_points))
     features = {
-        "state_3d": _by_raw_step(episode.raw_steps, [[round(float(c), 6) for c in p[:3]] for p in xyz]),
+        "state_3d": _by_raw_step(episode.raw_steps, state_3d_entries(xyz)),
         "move_primitive": _by_raw_step(episode.raw_steps, list(moves)),
         "gripper_position": points,
         "bboxes": _by_raw_step(episode.raw_steps, list(bboxes)),

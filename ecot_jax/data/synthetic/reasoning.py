@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ecot_jax.data.reasoning_schema import gripper_position_entries
+from ecot_jax.data.reasoning_schema import gripper_position_entries, state_3d_entries
 from ecot_jax.sim.expert import Episode
 from ecot_jax.labeling.primitives import movement_primitives
 
@@ -92,7 +92,7 @@ def episode_record(episode: Episode, *, file_path: str, episode_id: int,
                                             episode.container.kind, moves[t])
                  for t in range(steps)}
     features = {
-        "state_3d": [[round(float(v), 6) for v in s[:3]] for s in episode.states],
+        "state_3d": state_3d_entries(episode.states),
         "move_primitive": moves,
         "gripper_position": gripper_position_entries(gripper_pixels),
         "bboxes": bboxes,
