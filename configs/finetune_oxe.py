@@ -7,7 +7,7 @@ samples, robot : vision-language 3:1, AdamW lr 2e-5 constant, wd 0, clip 1.0, 20
 
 from ecot_jax.training import config_defaults
 
-TINY_ECOT_SHARE = 0.5
+TINY_ECOT_SHARE = 0.75
 
 
 def get_config(variant: str = ""):
@@ -21,8 +21,9 @@ def get_config(variant: str = ""):
     config.data.vlm_image_root = "data/llava/images"
     config.data.robot_fraction = 0.75
     config.data.global_batch_size = 256
-    # tiny: half the robot rows carry reasoning (not 13%): at 13% the 200-step main job saw ~400
-    # chains and wrote none that parsed (docs/results.md, "The README main job").
+    # tiny: three quarters of the robot rows carry reasoning (not 13%): at 13% the 200-step main job
+    # saw ~400 chains and wrote none that parsed; at 50% on the 24-episode world, 30% of held-out
+    # chains failed (docs/results.md section 2, "The README main job").
     config = config_defaults.apply_variant(config, variant, tiny_mixture="synthetic_oxe_ecot",
                                            tiny_pinned_shares={"bridge_ecot": TINY_ECOT_SHARE})
     if variant == "tiny":

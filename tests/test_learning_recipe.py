@@ -23,7 +23,7 @@ def load(name: str, variant: str = ""):
 def test_main_job_tiny_recipe_is_the_measured_one():
     tiny = load("finetune_oxe", "tiny")
     assert tiny.model.size == "mini" and tiny.num_steps == 600 and tiny.data_restart_every == -1
-    assert dict(tiny.data.pinned_shares) == {"bridge_ecot": 0.5}
+    assert dict(tiny.data.pinned_shares) == {"bridge_ecot": 0.75}
     assert (tiny.data.global_batch_size, tiny.data.robot_fraction, tiny.data.max_tokens) == (8, 0.75, 288)
     o = tiny.optimizer
     assert (o.learning_rate, o.schedule, o.warmup_steps, o.clip_norm) == (3e-3, "cosine", 20, 1.0)

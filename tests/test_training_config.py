@@ -57,7 +57,7 @@ def test_finetune_oxe_is_the_paper_recipe():
     assert (o.learning_rate, o.schedule, o.warmup_steps, o.weight_decay, o.clip_norm) == (2e-5, "constant", 0, 0.0, 1.0)
     assert config.num_steps == 20_000
     tiny = load("finetune_oxe", "tiny")
-    assert tiny.data.mixture == "synthetic_oxe_ecot" and dict(tiny.data.pinned_shares) == {"bridge_ecot": 0.5}
+    assert tiny.data.mixture == "synthetic_oxe_ecot" and dict(tiny.data.pinned_shares) == {"bridge_ecot": 0.75}
     assert tiny.data.vlm_json.startswith("data/synthetic/")
 
 
