@@ -56,19 +56,23 @@ def unstack_layers(llm_params) -> tuple:
 
 
 def write_slots(buffer, new, layer, index):
-    """`new: [B, S, KV, hd]` written into `buffer: [L, B, KV, C, hd]` at layer `layer`, slots
+    """`new: [B, S, KV, hd]` written into `buffer: [L, B, KV, C, hd]` at layer `layer` (or into one
+    layer's `[B, KV, C, hd]`), slots
     `[index, index + S)`: one shared `index: int32[]`, or one start per row (`int32[B]`, the
     speculative verifier's rows accept different numbers of draft tokens)."""
     new = jnp.swapaxes(new.astype(buffer.dtype), 1, 2)  # [B, KV, S, hd]: head-major like the buffer
-    if buffer.ndim == 4:  # one layer's own buffer [B, KV, C, hd] (`KVCache.unstacked()`)
-        if jnp.ndim(index) == 0:
-            return jax.lax.dynamic_update_slice(buffer, new, (0, 0, index, 0))
-        write_one = lambda row, row_new, start: jax.lax.dynamic_update_slice(row, row_new, (0, start, 0))  # noqa: E731
-        return jax.vmap(write_one)(buffer, new, index)
+    # The stacked buffer is written at `layer`; one layer's own `[B, KV, C, hd]` buffer
+    # (`KVCache.unstacked()`) has no layer axis.
+    lead = () if buffer.ndim == 4 else (layer,)
+
+    def at_layer(update):
+        return update.reshape((1,) * len(lead) + update.shape)
+
     if jnp.ndim(index) == 0:
-        return jax.lax.dynamic_update_slice(buffer, new[None], (layer, 0, 0, index, 0))
-    write_row = lambda rows, row_new, start: jax.lax.dynamic_update_slice(rows, row_new[None], (layer, 0, start, 0))  # noqa: E731
-    return jax.vmap(write_row, in_axes=(1, 0, 0), out_axes=1)(buffer, new, index)
+        return jax.lax.dynamic_update_slice(buffer, at_layer(new), (*lead, 0, 0, index, 0))
+    write_row = lambda rows, row_new, start: jax.lax.dynamic_update_slice(rows, at_layer(row_new), (*lead, 0, start, 0))  # noqa: E731
+    batch_axis = len(lead)
+    return jax.vmap(write_row, in_axes=(batch_axis, 0, 0), out_axes=batch_axis)(buffer, new, index)
 
 
 def rope_tables(positions, head_dim: int, theta: float):
