@@ -297,18 +297,17 @@ class Sampler:
         # A batch without any image skips the towers and the patch slots (VLA.prefill, images=None):
         # the same tokens, without P masked slots in every decode step's attention.
         text_only = not has_image.any()
+        prompt_slots = length + (0 if text_only else self.num_patches)
         # A verify pass writes up to draft_chunk slots past the last accepted token.
-        cache_size = length + (0 if text_only else self.num_patches) + budget + (0 if drafts is None else chunk)
+        cache_size = prompt_slots + budget + (0 if drafts is None else chunk)
         rng = jax.random.key(0) if rng is None else rng
         windows = (cache_size,) if self.min_window is None else \
-            attention_windows(length + (0 if text_only else self.num_patches), cache_size, self.min_window)
+            attention_windows(prompt_slots, cache_size, self.min_window)
 
         start = time.perf_counter()
         # The prompt fills a cache of the first window's size; the decode loops grow it (`KVCache.resized`).
-        if text_only:
-            logits, cache = self._prefill(self.params, tokens, mask, None, None, cache_size=windows[0])
-        else:
-            logits, cache = self._prefill(self.params, tokens, mask, images, has_image, cache_size=windows[0])
+        vision = (None, None) if text_only else (images, has_image)
+        logits, cache = self._prefill(self.params, tokens, mask, *vision, cache_size=windows[0])
         jax.block_until_ready(logits)
         prefilled = time.perf_counter()
         stats = {}
