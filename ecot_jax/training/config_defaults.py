@@ -103,6 +103,16 @@ def base_config() -> ml_collections.ConfigDict:
     c.optimizer.frozen = ()  # top-level param names kept fixed, e.g. ("dino", "siglip")
     c.optimizer.grad_accum_steps = 1
 
+    # The vision stage (ecot_jax.training.tower_pretrain): steps > 0 first pretrains the init's
+    # vision towers on the world's renders (a dense per-patch colour/kind objective), as OpenVLA's
+    # towers come pretrained; the result is cached under data.root/checkpoints/ and is the run's init.
+    c.tower_pretrain = ml_collections.ConfigDict()
+    c.tower_pretrain.steps = 0
+    c.tower_pretrain.batch = 32
+    c.tower_pretrain.frames = 6000
+    c.tower_pretrain.learning_rate = 1e-3
+    c.tower_pretrain.seed = 0
+
     c.mesh = ml_collections.ConfigDict()
     c.mesh.data = 1
     c.mesh.fsdp = -1  # -1 = all remaining devices

@@ -172,6 +172,12 @@ def _problems(config: ml_collections.ConfigDict) -> list[str]:
     integer("final_closed_loop.episodes", 0, "0 = no closed loop after training")
     integer("final_closed_loop.max_steps", 0, "0 = the env's time limit")
     integer("final_closed_loop.gif_episodes", 0, "episode GIFs per suite")
+    integer("tower_pretrain.steps", 0, "vision-stage steps; 0 = none")
+    integer("tower_pretrain.batch", 1, "rendered frames per vision-stage step")
+    integer("tower_pretrain.frames", 1, "frames rendered for the vision stage")
+    integer("tower_pretrain.seed", 0, "the vision stage's render and sampling seed")
+    stage_lr = _get(config, "tower_pretrain.learning_rate")
+    need(isinstance(stage_lr, (int, float)) and stage_lr > 0, "tower_pretrain.learning_rate", "must be > 0")
     fraction = _get(config, "data.robot_fraction")
     need(isinstance(fraction, (int, float)) and 0 < fraction <= 1, "data.robot_fraction",
          "must be in (0, 1]: the robot share of every batch (0.75 = robot : vision-language 3:1; "

@@ -51,7 +51,7 @@ from ecot_jax.models.configs import VLAConfig, get_model_config
 from ecot_jax.models.vla import VLA
 from ecot_jax.training import config_defaults, flops, mesh as mesh_lib, optimizer as optimizer_lib
 from ecot_jax.training import config_validation, data_stream, generated_init, resume as resume_lib
-from ecot_jax.training import train_step as step_lib
+from ecot_jax.training import train_step as step_lib, tower_pretrain
 from ecot_jax.training.metric_logging import MetricLogger, drop_records_after
 from ecot_jax.training.metrics import MetricAccumulator
 from ecot_jax.training.run_guards import (SigtermFlag, check_finite, check_token_budget, disk_full_as_user_error,
@@ -173,6 +173,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
     _check_workdir(config, workdir)
     prepare_inputs(config, config_name)
     config = generated_init.resolve_init_checkpoint(config)  # "generated:openvla" or a HF folder -> its import
+    config = tower_pretrain.ensure_pretrained_towers(config)  # tower_pretrain.steps > 0: the vision stage first
     _check_workdir(config, workdir)  # the generated checkpoint's cached dir, now that it is known
     mesh = mesh_lib.mesh_from_config(config.mesh)
     vla_config = model_config(config)

@@ -1,0 +1,364 @@
+"""The vision stage: pretrain the vision towers on the world's own renders, as OpenVLA's towers
+come pretrained (DINOv2, SigLIP) before any robot data.
+
+No pretrained towers exist at the `mini` size, and trained from their random init by the action
+loss alone the towers throw away where things are (docs/results.md, "The mini-OpenVLA base"). So
+the base's towers are first taught to see this world: a dense, per-patch objective on rendered
+training scenes. Each 28-px patch is split into `CELLS x CELLS` cells, and a linear head on the
+patch's two tower tokens (DINOv2's and SigLIP's channels, as the projector sees them) names what
+covers each cell: its colour (or the gripper, or nothing) and its kind (ball, block, bowl, plate,
+the gripper, or nothing). A token that answers this knows which colours and kinds are in its patch
+and where inside the patch they are, which is what a policy needs to put the gripper on an object.
+
+Only what training may show is rendered: scenes from `sim.tasks.training_scene` (no held-out
+colour x kind pair, training object counts) seen by the cameras of the training datasets (Bridge's
+main camera at the training view, fractal's and taco's static cameras), never the OOD view. The
+gripper is placed anywhere over the workspace, open or closed, sometimes holding an object.
+
+    python -m ecot_jax.training.tower_pretrain --init=data/base_world/checkpoints/openvla-mini-KEY \\
+        --out=runs/towers --steps=3000
+
+`ensure_pretrained_towers` is what a config with `config.tower_pretrain.steps > 0` runs at start:
+the init checkpoint with its towers pretrained, written once to `DATA_ROOT/checkpoints/` under a
+key of the init and the stage's settings, and reused after.
+
+>>> colour_class("gripper"), kind_class("bowl")
+(1, 4)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ecot_jax.sim import cameras
+from ecot_jax.sim.render import GRIPPER_LABEL, GripperPose, render_view
+from ecot_jax.sim.tasks import training_scene
+from ecot_jax.sim.world import COLOURS, CONTAINER_KINDS, KIND_HEIGHT, PICKABLE_KINDS, WORKSPACE_X, WORKSPACE_Y
+
+COLOUR_CLASSES = ("none", "gripper") + tuple(COLOURS)
+KIND_CLASSES = ("none", "gripper") + PICKABLE_KINDS + CONTAINER_KINDS
+CELLS = 4                       # cells per patch side: 28-px patches -> 7-px cells
+# A cell is named after an object (or the gripper) covering at least this share of it; the table
+# needs three times as many pixels to win, so a small object's edge cells still name it.
+BACKGROUND_HANDICAP = 3.0
+# Cells with something in them weigh this much more in the loss: most of a frame is table.
+OBJECT_WEIGHT = 4.0
+VERSION = 1                     # bump when the renders or the objective change (new cache keys)
+
+
+def colour_class(name: str) -> int:
+    return COLOUR_CLASSES.index(name)
+
+
+def kind_class(name: str) -> int:
+    return KIND_CLASSES.index(name)
+
+
+@dataclasses.dataclass(frozen=True)
+class StageSettings:
+    """What the stage does; everything here goes into the cache key."""
+
+    steps: int = 3000
+    batch: int = 32
+    frames: int = 6000          # rendered once, then sampled with replacement
+    learning_rate: float = 1e-3
+    seed: int = 0
+    train_towers: bool = True   # False: the head alone learns (what a linear read of the init's tokens gets)
+
+
+def _camera(rng: np.random.Generator):
+    """Training datasets' static cameras: Bridge's main camera (training view) most of the time."""
+    draw = rng.random()
+    if draw < 0.7:
+        return cameras.bridge_main_camera(rng, "train")
+    if draw < 0.85:
+        return cameras.fractal_camera(rng)
+    return cameras.taco_static_camera(rng)
+
+
+def _gripper(rng: np.random.Generator, objects) -> tuple[GripperPose, list]:
+    """A gripper pose over the workspace; a third of the time it holds a pickable object."""
+    pickable = [i for i, o in enumerate(objects) if not o.is_container]
+    x = rng.uniform(WORKSPACE_X[0] - 0.04, WORKSPACE_X[1] + 0.04)
+    y = rng.uniform(WORKSPACE_Y[0] - 0.04, WORKSPACE_Y[1] + 0.04)
+    z = rng.uniform(0.015, 0.20)
+    yaw = rng.uniform(-math.pi / 2, math.pi / 2)
+    if pickable and rng.random() < 1 / 3:
+        index = pickable[int(rng.integers(len(pickable)))]
+        held = objects[index]
+        z = max(z, held.height / 2 + 0.002)
+        objects = list(objects)
+        objects[index] = held.moved_to((x, y, z - KIND_HEIGHT[held.kind] / 2))
+        opening = (2 * held.radius - 0.008) / 0.06
+        return GripperPose((x, y, z), yaw, float(np.clip(opening, 0.0, 1.0))), objects
+    return GripperPose((x, y, z), yaw, float(rng.uniform(0.0, 1.0))), list(objects)
+
+
+def cell_classes(labels: np.ndarray, objects, grid: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel labels uint8[S, S] (0 table, i + 1 object i, GRIPPER_LABEL) -> the colour and kind
+    class of each of `grid x grid` cells (uint8[grid, grid] each).
+
+    >>> from ecot_jax.sim.world import TableObject
+    >>> labels = np.zeros((8, 8), np.uint8); labels[:2, :2] = 1; labels[6:, 6:] = GRIPPER_LABEL
+    >>> colour, kind = cell_classes(labels, [TableObject("ball", "red", (0, 0, 0))], grid=4)
+    >>> int(colour[0, 0]) == colour_class("red"), int(kind[3, 3]) == kind_class("gripper"), int(colour[1, 1])
+    (True, True, 0)
+    """
+    size = labels.shape[0]
+    if labels.shape != (size, size) or size % grid:
+        raise ValueError(f"labels {labels.shape}: a square map whose side is a multiple of {grid}")
+    codes = np.where(labels == GRIPPER_LABEL, len(objects) + 1, labels).astype(np.int64)
+    cell = size // grid
+    blocks = codes.reshape(grid, cell, grid, cell).transpose(0, 2, 1, 3).reshape(grid, grid, -1)
+    counts = np.stack([(blocks == c).sum(-1) for c in range(len(objects) + 2)], -1).astype(np.float64)
+    counts[..., 0] /= BACKGROUND_HANDICAP
+    winner = counts.argmax(-1)
+    colour_of = np.array([0] + [colour_class(o.colour) for o in objects] + [colour_class("gripper")], np.uint8)
+    kind_of = np.array([0] + [kind_class(o.kind) for o in objects] + [kind_class("gripper")], np.uint8)
+    return colour_of[winner], kind_of[winner]
+
+
+def render_frames(count: int, seed: int, image_size: int, grid: int, progress=None):
+    """`count` rendered training scenes: (images uint8[N, S, S, 3] at the model's size, colour
+    classes uint8[N, grid, grid], kind classes uint8[N, grid, grid])."""
+    from PIL import Image
+
+    from ecot_jax.image_resize import resize_frames
+
+    rng = np.random.default_rng([int(seed), 11])
+    images, colours, kinds = [], [], []
+    for _ in range(count):
+        scene = training_scene(rng)
+        camera = _camera(rng)
+        gripper, objects = _gripper(rng, scene.objects)
+        view = render_view(camera, objects, gripper, labels=True)
+        images.append(resize_frames(view.image, image_size))
+        labels = np.asarray(Image.fromarray(view.labels).resize((image_size, image_size), Image.NEAREST))
+        colour, kind = cell_classes(labels, objects, grid)
+        colours.append(colour)
+        kinds.append(kind)
+        if progress is not None:
+            progress()
+    return np.stack(images), np.stack(colours), np.stack(kinds)
+
+
+# --------------------------------------------------------------------------------- training
+def _tower_tokens(model, images):
+    """f32[B, P, D_dino + D_siglip]: the towers' patch tokens, as the projector receives them."""
+    import jax.numpy as jnp
+
+    features = [tower(images) for tower in (getattr(model, "dino", None), getattr(model, "siglip", None)) if tower]
+    return jnp.concatenate(features, axis=-1)
+
+
+def _patch_cells(classes: np.ndarray, patches_per_side: int) -> np.ndarray:
+    """uint8[N, G, G] cell classes -> int32[N, P, CELLS * CELLS], patches in the towers' row-major order."""
+    n = classes.shape[0]
+    p, c = patches_per_side, CELLS
+    return classes.reshape(n, p, c, p, c).transpose(0, 1, 3, 2, 4).reshape(n, p * p, c * c).astype(np.int32)
+
+
+def pretrain_towers(params: dict, model_config, settings: StageSettings, progress: bool = True,
+                    log=print) -> tuple[dict, dict]:
+    """`(params with trained "dino"/"siglip", metrics)`; everything else in `params` is returned as is.
+    `metrics` holds the held-out cell accuracy (cells with something in them) before and after."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+    from tqdm import tqdm
+
+    from ecot_jax.models.vla import VLA
+
+    cfg = model_config.replace(dtype="float32")
+    towers = [name for name in ("dino", "siglip") if getattr(cfg, name) is not None]
+    if not towers:
+        raise ValueError("tower_pretrain: the model has no vision towers")
+    patch = (cfg.dino or cfg.siglip).patch_size
+    size = (cfg.dino or cfg.siglip).image_size
+    if size % patch or patch % CELLS:
+        raise ValueError(f"tower_pretrain: image size {size} and patch {patch} must split into {CELLS} x {CELLS} cells")
+    per_side = size // patch
+    held_out = max(256, settings.frames // 10)
+    with tqdm(total=settings.frames + held_out, desc="render", unit="frame", disable=not progress) as bar:
+        images, colours, kinds = render_frames(settings.frames + held_out, settings.seed, size, per_side * CELLS,
+                                               progress=lambda: bar.update(1))
+    colours, kinds = _patch_cells(colours, per_side), _patch_cells(kinds, per_side)
+
+    model = VLA(cfg)
+    width = sum(getattr(cfg, name).width for name in towers)
+    outputs = CELLS * CELLS * (len(COLOUR_CLASSES) + len(KIND_CLASSES))
+    key = jax.random.PRNGKey(settings.seed)
+    head = {"kernel": jax.random.normal(key, (width, outputs), jnp.float32) * width ** -0.5,
+            "bias": jnp.zeros((outputs,), jnp.float32)}
+    trainable = {"towers": {name: params[name] for name in towers}, "head": head}
+    fixed = {k: v for k, v in params.items() if k not in towers}
+
+    def logits_of(train, batch_images):
+        tower_params = train["towers"] if settings.train_towers else jax.lax.stop_gradient(train["towers"])
+        tokens = model.apply({"params": {**fixed, **tower_params}}, batch_images, method=_tower_tokens)
+        out = tokens @ train["head"]["kernel"] + train["head"]["bias"]
+        out = out.reshape(*tokens.shape[:2], CELLS * CELLS, len(COLOUR_CLASSES) + len(KIND_CLASSES))
+        return out[..., :len(COLOUR_CLASSES)], out[..., len(COLOUR_CLASSES):]
+
+    def loss_fn(train, batch_images, colour, kind):
+        colour_logits, kind_logits = logits_of(train, batch_images)
+        weight = jnp.where((colour > 0) | (kind > 0), OBJECT_WEIGHT, 1.0)
+        ce = (optax.softmax_cross_entropy_with_integer_labels(colour_logits, colour)
+              + optax.softmax_cross_entropy_with_integer_labels(kind_logits, kind))
+        return (ce * weight).sum() / weight.sum()
+
+    schedule = optax.warmup_cosine_decay_schedule(0.0, settings.learning_rate, min(200, settings.steps // 10 + 1),
+                                                  settings.steps)
+    optimizer = optax.adamw(schedule, weight_decay=1e-4)
+    opt_state = optimizer.init(trainable)
+
+    @jax.jit
+    def step(train, opt_state, batch_images, colour, kind):
+        loss, grads = jax.value_and_grad(loss_fn)(train, batch_images, colour, kind)
+        updates, opt_state = optimizer.update(grads, opt_state, train)
+        return optax.apply_updates(train, updates), opt_state, loss
+
+    @jax.jit
+    def predict(train, batch_images):
+        colour_logits, kind_logits = logits_of(train, batch_images)
+        return colour_logits.argmax(-1), kind_logits.argmax(-1)
+
+    def accuracy(train) -> dict:
+        hits = {"colour": 0, "kind": 0}
+        total = 0
+        for start in range(settings.frames, settings.frames + held_out, 64):
+            stop = min(start + 64, settings.frames + held_out)
+            colour_hat, kind_hat = (np.asarray(x) for x in predict(train, images[start:stop]))
+            occupied = (colours[start:stop] > 0) | (kinds[start:stop] > 0)
+            hits["colour"] += int(((colour_hat == colours[start:stop]) & occupied).sum())
+            hits["kind"] += int(((kind_hat == kinds[start:stop]) & occupied).sum())
+            total += int(occupied.sum())
+        return {name: value / max(total, 1) for name, value in hits.items()}
+
+    rng = np.random.default_rng([settings.seed, 12])
+    began = time.perf_counter()
+    losses = []
+    with tqdm(total=settings.steps, desc="vision stage", unit="step", disable=not progress) as bar:
+        for index in range(settings.steps):
+            pick = rng.integers(0, settings.frames, settings.batch)
+            trainable, opt_state, loss = step(trainable, opt_state, images[pick], colours[pick], kinds[pick])
+            if index % 50 == 0 or index == settings.steps - 1:
+                losses.append(float(loss))
+                bar.set_postfix(loss=f"{losses[-1]:.3f}")
+            bar.update(1)
+    after = accuracy(trainable)
+    metrics = {"steps": settings.steps, "frames": settings.frames, "held_out_frames": held_out,
+               "final_loss": losses[-1], "held_out_cell_accuracy": after, "seconds": time.perf_counter() - began}
+    log(f"vision stage: held-out cell accuracy colour {after['colour']:.3f}, kind {after['kind']:.3f} "
+        f"(cells with something in them), loss {losses[-1]:.3f}, {metrics['seconds']:.0f} s")
+    out = dict(params)
+    out.update({name: jax.device_get(trainable["towers"][name]) for name in towers})
+    return out, metrics
+
+
+# ------------------------------------------------------------------------------ the checkpoint
+def write_checkpoint(out_dir: str | Path, params: dict, init_dir: str | Path, metrics: dict) -> Path:
+    """The init checkpoint at `init_dir` with `params` (its towers pretrained): same meta, tokenizer
+    and extras, plus `tower_pretrain.json` (the stage's settings and held-out accuracy). Atomic."""
+    from ecot_jax.checkpoints import Checkpointer, load_checkpoint
+    from ecot_jax.fileio import atomic_directory
+
+    _, meta = load_checkpoint(init_dir)
+    with Checkpointer(init_dir) as source:
+        tokenizer, extras = source.tokenizer_dir, source.load_extras()
+    out_dir = Path(out_dir)
+    with atomic_directory(out_dir) as partial:
+        with Checkpointer(partial) as ckpt:
+            ckpt.save(0, params, meta, force=True)
+            ckpt.wait()
+            if tokenizer.is_dir():
+                ckpt.save_tokenizer(tokenizer)
+            if extras:
+                ckpt.save_extras(extras)
+        (Path(partial) / "tower_pretrain.json").write_text(json.dumps(metrics, indent=1) + "\n")
+    return out_dir
+
+
+def pretrained_dir(init_dir: str | Path, settings: StageSettings, data_root: str | Path) -> Path:
+    """`DATA_ROOT/checkpoints/INIT-towers-KEY`: KEY hashes the init's name, the stage's settings and VERSION."""
+    identity = {"init": Path(init_dir).resolve().name, "settings": dataclasses.asdict(settings), "version": VERSION}
+    key = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:10]
+    return Path(data_root) / "checkpoints" / f"{Path(init_dir).resolve().name}-towers-{key}"
+
+
+def settings_from_config(stage) -> StageSettings:
+    """`config.tower_pretrain` (ConfigDict) -> StageSettings."""
+    return StageSettings(steps=int(stage.steps), batch=int(stage.batch), frames=int(stage.frames),
+                         learning_rate=float(stage.learning_rate), seed=int(stage.seed))
+
+
+def ensure_pretrained_towers(config):
+    """`config` itself when `config.tower_pretrain.steps` is 0; else a copy whose init_checkpoint is
+    the init with its towers pretrained (made now if it is not cached), after printing one line."""
+    import copy
+
+    import jax
+
+    from ecot_jax.checkpoints import load_checkpoint
+
+    stage = config.get("tower_pretrain")
+    if stage is None or int(stage.steps) <= 0:
+        return config
+    if not config.init_checkpoint:
+        raise ValueError("config.tower_pretrain.steps > 0 pretrains the towers of config.init_checkpoint, which is ''; "
+                         "set an init checkpoint (e.g. generated:openvla) or tower_pretrain.steps=0")
+    settings = settings_from_config(stage)
+    out = pretrained_dir(config.init_checkpoint, settings, config.data.root)
+    how = "cached"
+    if not out.is_dir():
+        if jax.process_count() > 1:
+            raise RuntimeError(f"tower_pretrain: {out} is missing; make it once on one process "
+                               f"(python -m ecot_jax.training.tower_pretrain --init={config.init_checkpoint} "
+                               f"--out={out}) before a multi-process run")
+        params, meta = load_checkpoint(config.init_checkpoint)
+        params, metrics = pretrain_towers(params, meta.model, settings)
+        write_checkpoint(out, params, config.init_checkpoint, {"settings": dataclasses.asdict(settings), **metrics})
+        how = "made now"
+    print(f"init_checkpoint: {out} ({how}: {config.init_checkpoint} with its vision towers pretrained on the world's "
+          f"renders for {settings.steps} steps, ecot_jax.training.tower_pretrain)", flush=True)
+    resolved = copy.deepcopy(config)
+    resolved.init_checkpoint_source = f"{config.init_checkpoint_source}; towers pretrained ({out.name})"
+    resolved.init_checkpoint = str(out)
+    return resolved
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    from ecot_jax import quiet
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--init", required=True, help="an init checkpoint directory (e.g. an imported OpenVLA-format one)")
+    parser.add_argument("--out", required=True, help="where the checkpoint with pretrained towers goes (must not exist)")
+    for field in dataclasses.fields(StageSettings):
+        parser.add_argument(f"--{field.name}", type=(lambda v: v.lower() in ("1", "true", "yes")) if field.type in ("bool", bool)
+                            else type(field.default), default=field.default)
+    parser.add_argument("--verbose", action="store_true")
+    args = parser.parse_args(argv)
+    quiet.configure(args.verbose)
+    from ecot_jax.checkpoints import load_checkpoint
+
+    if Path(args.out).exists():
+        parser.error(f"--out {args.out} exists; pick a new directory")
+    settings = StageSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(StageSettings)})
+    params, meta = load_checkpoint(args.init)
+    params, metrics = pretrain_towers(params, meta.model, settings)
+    write_checkpoint(args.out, params, args.init, {"settings": dataclasses.asdict(settings), **metrics})
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
