@@ -4,11 +4,14 @@ come pretrained (DINOv2, SigLIP) before any robot data.
 No pretrained towers exist at the `mini` size, and trained from their random init by the action
 loss alone the towers throw away where things are (docs/results.md, "The mini-OpenVLA base"). So
 the base's towers are first taught to see this world: a dense, per-patch objective on rendered
-training scenes. Each 28-px patch is split into `CELLS x CELLS` cells, and a linear head on the
+training scenes. Each patch is split into cells of `CELL_PIXELS` (a 28-px patch into 4 x 4), and a linear head on the
 patch's two tower tokens (DINOv2's and SigLIP's channels, as the projector sees them) names what
 covers each cell: its colour (or the gripper, or nothing) and its kind (ball, block, bowl, plate,
-the gripper, or nothing). A token that answers this knows which colours and kinds are in its patch
-and where inside the patch they are, which is what a policy needs to put the gripper on an object.
+the gripper, or nothing), and which row and column of the image the patch is in. A token that
+answers this knows which colours and kinds are in its patch, where inside the patch they are and
+where the patch is, which is what a policy needs to put the gripper on an object. (The position
+matters on its own: at the random init a patch's column is barely readable off its token, a
+linear R^2 of 0.10, and the LLM's rotary positions shape its attention, not the values it reads.)
 
 Only what training may show is rendered: scenes from `sim.tasks.training_scene` (no held-out
 colour x kind pair, training object counts) seen by the cameras of the training datasets (Bridge's
@@ -44,13 +47,13 @@ from ecot_jax.sim.world import COLOURS, CONTAINER_KINDS, KIND_HEIGHT, PICKABLE_K
 
 COLOUR_CLASSES = ("none", "gripper") + tuple(COLOURS)
 KIND_CLASSES = ("none", "gripper") + PICKABLE_KINDS + CONTAINER_KINDS
-CELLS = 4                       # cells per patch side: 28-px patches -> 7-px cells
+CELL_PIXELS = 7                 # cell side in the model's pixels: a 28-px patch has 4 x 4 cells, a 14-px one 2 x 2
 # A cell is named after an object (or the gripper) covering at least this share of it; the table
 # needs three times as many pixels to win, so a small object's edge cells still name it.
 BACKGROUND_HANDICAP = 3.0
 # Cells with something in them weigh this much more in the loss: most of a frame is table.
 OBJECT_WEIGHT = 4.0
-VERSION = 1                     # bump when the renders or the objective change (new cache keys)
+VERSION = 2                     # bump when the renders or the objective change (new cache keys)
 
 
 def colour_class(name: str) -> int:
@@ -159,9 +162,11 @@ def _tower_tokens(model, images):
 
 
 def _patch_cells(classes: np.ndarray, patches_per_side: int) -> np.ndarray:
-    """uint8[N, G, G] cell classes -> int32[N, P, CELLS * CELLS], patches in the towers' row-major order."""
+    """uint8[N, G, G] cell classes -> int32[N, P, C * C] (C cells per patch side), patches in the
+    towers' row-major order."""
     n = classes.shape[0]
-    p, c = patches_per_side, CELLS
+    p = patches_per_side
+    c = classes.shape[1] // p
     return classes.reshape(n, p, c, p, c).transpose(0, 1, 3, 2, 4).reshape(n, p * p, c * c).astype(np.int32)
 
 
@@ -182,18 +187,20 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
         raise ValueError("tower_pretrain: the model has no vision towers")
     patch = (cfg.dino or cfg.siglip).patch_size
     size = (cfg.dino or cfg.siglip).image_size
-    if size % patch or patch % CELLS:
-        raise ValueError(f"tower_pretrain: image size {size} and patch {patch} must split into {CELLS} x {CELLS} cells")
-    per_side = size // patch
-    held_out = max(256, settings.frames // 10)
+    if size % patch or patch % CELL_PIXELS:
+        raise ValueError(f"tower_pretrain: patch size {patch} must split into {CELL_PIXELS}-px cells")
+    per_side, cells = size // patch, (patch // CELL_PIXELS) ** 2
+    held_out = max(min(256, settings.frames), settings.frames // 10)
     with tqdm(total=settings.frames + held_out, desc="render", unit="frame", disable=not progress) as bar:
-        images, colours, kinds = render_frames(settings.frames + held_out, settings.seed, size, per_side * CELLS,
+        images, colours, kinds = render_frames(settings.frames + held_out, settings.seed, size, size // CELL_PIXELS,
                                                progress=lambda: bar.update(1))
     colours, kinds = _patch_cells(colours, per_side), _patch_cells(kinds, per_side)
 
     model = VLA(cfg)
     width = sum(getattr(cfg, name).width for name in towers)
-    outputs = CELLS * CELLS * (len(COLOUR_CLASSES) + len(KIND_CLASSES))
+    classes = len(COLOUR_CLASSES) + len(KIND_CLASSES)
+    outputs = cells * classes + 2 * per_side   # + the patch's row and column
+    rows, columns = (np.indices((per_side, per_side)).reshape(2, -1))
     key = jax.random.PRNGKey(settings.seed)
     head = {"kernel": jax.random.normal(key, (width, outputs), jnp.float32) * width ** -0.5,
             "bias": jnp.zeros((outputs,), jnp.float32)}
@@ -204,15 +211,20 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
         tower_params = train["towers"] if settings.train_towers else jax.lax.stop_gradient(train["towers"])
         tokens = model.apply({"params": {**fixed, **tower_params}}, batch_images, method=_tower_tokens)
         out = tokens @ train["head"]["kernel"] + train["head"]["bias"]
-        out = out.reshape(*tokens.shape[:2], CELLS * CELLS, len(COLOUR_CLASSES) + len(KIND_CLASSES))
-        return out[..., :len(COLOUR_CLASSES)], out[..., len(COLOUR_CLASSES):]
+        where, out = out[..., cells * classes:], out[..., :cells * classes].reshape(*tokens.shape[:2], cells, classes)
+        return out[..., :len(COLOUR_CLASSES)], out[..., len(COLOUR_CLASSES):], where[..., :per_side], where[..., per_side:]
 
     def loss_fn(train, batch_images, colour, kind):
-        colour_logits, kind_logits = logits_of(train, batch_images)
+        colour_logits, kind_logits, row_logits, column_logits = logits_of(train, batch_images)
         weight = jnp.where((colour > 0) | (kind > 0), OBJECT_WEIGHT, 1.0)
         ce = (optax.softmax_cross_entropy_with_integer_labels(colour_logits, colour)
               + optax.softmax_cross_entropy_with_integer_labels(kind_logits, kind))
-        return (ce * weight).sum() / weight.sum()
+        # Where the patch is: a policy's direction to an object needs it in the token itself (the
+        # LLM's rotary positions reach its attention scores, not the values it reads).
+        place = (optax.softmax_cross_entropy_with_integer_labels(row_logits, jnp.broadcast_to(rows, row_logits.shape[:2]))
+                 + optax.softmax_cross_entropy_with_integer_labels(column_logits,
+                                                                   jnp.broadcast_to(columns, column_logits.shape[:2])))
+        return (ce * weight).sum() / weight.sum() + place.mean()
 
     schedule = optax.warmup_cosine_decay_schedule(0.0, settings.learning_rate, min(200, settings.steps // 10 + 1),
                                                   settings.steps)
@@ -227,20 +239,24 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
 
     @jax.jit
     def predict(train, batch_images):
-        colour_logits, kind_logits = logits_of(train, batch_images)
-        return colour_logits.argmax(-1), kind_logits.argmax(-1)
+        colour_logits, kind_logits, row_logits, column_logits = logits_of(train, batch_images)
+        return colour_logits.argmax(-1), kind_logits.argmax(-1), row_logits.argmax(-1), column_logits.argmax(-1)
 
     def accuracy(train) -> dict:
-        hits = {"colour": 0, "kind": 0}
-        total = 0
+        hits = {"colour": 0, "kind": 0, "row": 0, "column": 0}
+        total = patches = 0
         for start in range(settings.frames, settings.frames + held_out, 64):
             stop = min(start + 64, settings.frames + held_out)
-            colour_hat, kind_hat = (np.asarray(x) for x in predict(train, images[start:stop]))
+            colour_hat, kind_hat, row_hat, column_hat = (np.asarray(x) for x in predict(train, images[start:stop]))
             occupied = (colours[start:stop] > 0) | (kinds[start:stop] > 0)
             hits["colour"] += int(((colour_hat == colours[start:stop]) & occupied).sum())
             hits["kind"] += int(((kind_hat == kinds[start:stop]) & occupied).sum())
+            hits["row"] += int((row_hat == rows).sum())
+            hits["column"] += int((column_hat == columns).sum())
             total += int(occupied.sum())
-        return {name: value / max(total, 1) for name, value in hits.items()}
+            patches += row_hat.size
+        return {"colour": hits["colour"] / max(total, 1), "kind": hits["kind"] / max(total, 1),
+                "row": hits["row"] / patches, "column": hits["column"] / patches}
 
     rng = np.random.default_rng([settings.seed, 12])
     began = time.perf_counter()
@@ -255,9 +271,9 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
             bar.update(1)
     after = accuracy(trainable)
     metrics = {"steps": settings.steps, "frames": settings.frames, "held_out_frames": held_out,
-               "final_loss": losses[-1], "held_out_cell_accuracy": after, "seconds": time.perf_counter() - began}
+               "first_loss": losses[0], "final_loss": losses[-1], "held_out_cell_accuracy": after, "seconds": time.perf_counter() - began}
     log(f"vision stage: held-out cell accuracy colour {after['colour']:.3f}, kind {after['kind']:.3f} "
-        f"(cells with something in them), loss {losses[-1]:.3f}, {metrics['seconds']:.0f} s")
+        f"(cells with something in them); patch row {after['row']:.3f}, column {after['column']:.3f}; loss {losses[-1]:.3f}, {metrics['seconds']:.0f} s")
     out = dict(params)
     out.update({name: jax.device_get(trainable["towers"][name]) for name in towers})
     return out, metrics

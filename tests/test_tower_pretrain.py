@@ -1,0 +1,108 @@
+"""The vision stage (ecot_jax/training/tower_pretrain.py): what each cell is labelled, that the renders
+are deterministic training scenes, that training moves the towers and nothing else and learns, and that
+a config with tower_pretrain.steps > 0 makes the pretrained init once and reuses it."""
+
+import jax
+import numpy as np
+import pytest
+
+from ecot_jax.checkpoints import load_checkpoint
+from ecot_jax.sim.render import GRIPPER_LABEL
+from ecot_jax.sim.world import TableObject
+from ecot_jax.training import config_defaults, tower_pretrain
+from ecot_jax.training.config_validation import ConfigError, validate_config
+
+SETTINGS = tower_pretrain.StageSettings(steps=40, batch=8, frames=48, learning_rate=3e-3)
+
+
+def test_cells_name_what_covers_them_and_small_objects_beat_the_table():
+    labels = np.zeros((14, 14), np.uint8)
+    labels[0:7, 0:7] = 1                      # the ball fills cell (0, 0)
+    labels[7:9, 7:14] = 2                     # the bowl covers 2/7 of cell (1, 1): more than 1/(1 + 3)
+    labels[7:8, 0:7] = 2                      # 1/7 of cell (1, 0): the table wins there
+    labels[0:7, 7:14] = GRIPPER_LABEL
+    objects = [TableObject("ball", "red", (0, 0, 0)), TableObject("bowl", "blue", (0, 0, 0))]
+    colour, kind = tower_pretrain.cell_classes(labels, objects, grid=2)
+    names = [[tower_pretrain.COLOUR_CLASSES[c] for c in row] for row in colour]
+    kinds = [[tower_pretrain.KIND_CLASSES[k] for k in row] for row in kind]
+    assert names == [["red", "gripper"], ["none", "blue"]]
+    assert kinds == [["ball", "gripper"], ["none", "bowl"]]
+    with pytest.raises(ValueError, match="multiple of 3"):
+        tower_pretrain.cell_classes(labels, objects, grid=3)
+
+
+def test_renders_are_deterministic_and_labelled_at_the_model_size():
+    images, colours, kinds = tower_pretrain.render_frames(6, seed=3, image_size=56, grid=8)
+    again, colours_again, _ = tower_pretrain.render_frames(6, seed=3, image_size=56, grid=8)
+    other, _, _ = tower_pretrain.render_frames(6, seed=4, image_size=56, grid=8)
+    assert images.shape == (6, 56, 56, 3) and images.dtype == np.uint8
+    assert colours.shape == kinds.shape == (6, 8, 8)
+    np.testing.assert_array_equal(images, again)
+    np.testing.assert_array_equal(colours, colours_again)
+    assert not np.array_equal(images, other)
+    # Every frame shows the gripper or objects somewhere, and a cell's colour and kind agree on
+    # whether something is there.
+    assert ((colours > 0).reshape(6, -1).any(1)).all()
+    np.testing.assert_array_equal(colours > 0, kinds > 0)
+
+
+def test_the_stage_trains_the_towers_only_and_learns(random_checkpoint_dir):
+    params, meta = load_checkpoint(random_checkpoint_dir)
+    trained, metrics = tower_pretrain.pretrain_towers(params, meta.model, SETTINGS, progress=False, log=lambda _: None)
+    for name in ("dino", "siglip"):
+        before, after = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(t[name])])
+                         for t in (params, trained))
+        assert not np.allclose(before, after)
+    for name in set(params) - {"dino", "siglip"}:
+        for a, b in zip(jax.tree.leaves(params[name]), jax.tree.leaves(trained[name])):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert metrics["final_loss"] < metrics["first_loss"]
+    accuracy = metrics["held_out_cell_accuracy"]
+    assert set(accuracy) == {"colour", "kind", "row", "column"} and all(0.0 <= v <= 1.0 for v in accuracy.values())
+    assert metrics["held_out_frames"] == SETTINGS.frames
+
+
+def _config(init_dir, root, steps):
+    config = config_defaults.base_config()
+    config.init_checkpoint = str(init_dir)
+    config.data.root = str(root)
+    config.tower_pretrain.update(steps=steps, batch=SETTINGS.batch, frames=SETTINGS.frames,
+                                 learning_rate=SETTINGS.learning_rate)
+    return config
+
+
+def test_a_config_with_stage_steps_starts_from_the_pretrained_init_made_once(random_checkpoint_dir, tmp_path, capsys):
+    unchanged = _config(random_checkpoint_dir, tmp_path, steps=0)
+    assert tower_pretrain.ensure_pretrained_towers(unchanged) is unchanged
+
+    config = _config(random_checkpoint_dir, tmp_path, steps=SETTINGS.steps)
+    resolved = tower_pretrain.ensure_pretrained_towers(config)
+    assert "made now" in capsys.readouterr().out
+    out = tmp_path / "checkpoints"
+    (made,) = list(out.iterdir())
+    assert resolved.init_checkpoint == str(made) and config.init_checkpoint == str(random_checkpoint_dir)
+    params, meta = load_checkpoint(made)
+    _, init_meta = load_checkpoint(random_checkpoint_dir)
+    assert meta.model == init_meta.model and (made / "tower_pretrain.json").is_file()
+    assert (made / "tokenizer").is_dir()
+    stamp = (made / "tower_pretrain.json").stat().st_mtime_ns
+
+    again = tower_pretrain.ensure_pretrained_towers(config)
+    assert "cached" in capsys.readouterr().out and again.init_checkpoint == str(made)
+    assert (made / "tower_pretrain.json").stat().st_mtime_ns == stamp
+    # Other settings are another checkpoint, never a stale one.
+    other = tower_pretrain.pretrained_dir(random_checkpoint_dir, tower_pretrain.StageSettings(steps=41), tmp_path)
+    assert other != made
+
+
+def test_bad_stage_values_are_config_errors():
+    config = config_defaults.base_config()
+    config.tower_pretrain.steps = -1
+    config.tower_pretrain.learning_rate = 0.0
+    with pytest.raises(ConfigError, match="tower_pretrain.steps.*\n.*tower_pretrain.learning_rate"):
+        validate_config(config)
+    config = config_defaults.base_config()
+    config.init_checkpoint = ""
+    config.tower_pretrain.steps = 5
+    with pytest.raises(ValueError, match="init_checkpoint"):
+        tower_pretrain.ensure_pretrained_towers(config)
