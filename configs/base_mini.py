@@ -56,7 +56,7 @@ def get_config(variant: str = ""):
     data.shuffle_buffer = 20_000
     data.num_threads = 2
     config.data_restart_every = -1  # never refill the shuffle buffer mid-run
-    config.num_steps = 24_000
+    config.num_steps = 12_000
     config.optimizer.learning_rate = 2e-3
     config.optimizer.schedule = "cosine"
     config.optimizer.warmup_steps = 300
@@ -72,6 +72,12 @@ def get_config(variant: str = ""):
     # it and the actions start to (docs/results.md, "The mini-OpenVLA base"), and a step costs less.
     if variant != "train_towers":
         config.optimizer.frozen = ("dino", "siglip")
+    # First the vision stage: the towers learn to see this world on its own renders (per-patch
+    # colour, kind and position, ecot_jax.training.tower_pretrain), as OpenVLA starts from towers
+    # that are pretrained. Without it, a patch's column is barely readable off its token (linear
+    # R^2 0.10) and the frozen base steers blind sideways (docs/results.md, "The mini-OpenVLA base").
+    config.tower_pretrain.steps = 3000
+    config.tower_pretrain.frames = 4000
     if variant == "tiny":
         # The same path on a small world of its own, for a smoke run and the tests.
         data.root = "data/base_world_tiny"
@@ -89,4 +95,6 @@ def get_config(variant: str = ""):
         config.logging.every = 5
         config.final_closed_loop.episodes = 2
         config.final_closed_loop.max_steps = 5
+        config.tower_pretrain.steps = 20
+        config.tower_pretrain.frames = 64
     return config
