@@ -491,7 +491,7 @@ def test_outdated_world_is_replaced_only_once_the_new_one_is_complete(tmp_path, 
 
     made = []
 
-    def fake_generate(out_dir, *, seed, size, action_noise, progress, tokenizer_from=None):
+    def fake_generate(out_dir, *, seed, size, action_noise, progress):
         made.append((seed, size, action_noise))
         os.makedirs(out_dir)
         with open(os.path.join(out_dir, MANIFEST), "w") as f:
@@ -518,7 +518,7 @@ def test_config_asks_for_the_world_with_its_recovery_data(tmp_path, monkeypatch)
 
     made = []
 
-    def fake_generate(out_dir, *, seed, size, action_noise, progress, tokenizer_from=None):
+    def fake_generate(out_dir, *, seed, size, action_noise, progress):
         made.append(action_noise)
         os.makedirs(out_dir)
         with open(os.path.join(out_dir, MANIFEST), "w") as f:
@@ -808,28 +808,3 @@ def _data_config(root, mixture: str):
     data.root, data.mixture, data.cache_dir = str(root), mixture, str(root / ".cache")
     data.reasoning_json = str(root / "embodied_features_bridge.json")
     return data
-
-
-def test_a_world_can_use_a_given_tokenizer_and_refuses_another(small_synthetic_world, tmp_path):
-    """`tokenizer_from` (a shipped base's tokenizer folder) becomes the world's tokenizer byte for
-    byte, recorded in the manifest; asking that world for another tokenizer, or a trained one's world
-    for a given one, is an error naming the tokenizer."""
-    from ecot_jax.synthetic import WorldSize, ensure_synthetic
-    from ecot_jax.synthetic.layout import tokenizer_digest
-
-    given = os.path.join(small_synthetic_world, "tokenizer")
-    root = tmp_path / "world"
-    ensure_synthetic(root, size=WorldSize(2, 1, 1, 2), progress=False, tokenizer_from=given)
-    with open(os.path.join(given, "tokenizer.json"), "rb") as a, open(root / "tokenizer" / "tokenizer.json", "rb") as b:
-        assert a.read() == b.read()
-    assert read_manifest(root)["options"]["tokenizer_from"] == {"path": given, "sha256": tokenizer_digest(given)}
-    ensure_synthetic(root, tokenizer_from=given)                  # the same: accepted as it is
-    other = tmp_path / "other_tokenizer"
-    other.mkdir()
-    (other / "tokenizer.json").write_text("{}")
-    with pytest.raises(ValueError, match="tokenizer="):
-        ensure_synthetic(root, tokenizer_from=str(other))
-    with pytest.raises(ValueError, match="trained on the world's own text"):
-        ensure_synthetic(small_synthetic_world, tokenizer_from=given)
-    with pytest.raises(FileNotFoundError, match="tokenizer.json"):
-        ensure_synthetic(tmp_path / "third", tokenizer_from=str(tmp_path))

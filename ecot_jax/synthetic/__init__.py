@@ -28,18 +28,17 @@ import uuid
 from pathlib import Path
 
 from ecot_jax.fileio import pid_alive as _pid_alive
-from ecot_jax.synthetic.layout import GENERATOR_VERSION, MANIFEST, SIZES, WorldSize, resolve_size, tokenizer_digest
+from ecot_jax.synthetic.layout import GENERATOR_VERSION, MANIFEST, SIZES, WorldSize, resolve_size
 
 __all__ = ["ensure_synthetic", "generate_world", "read_manifest",
            "resolve_size", "ensure_for_config", "ensure_if_synthetic", "SIZES", "WorldSize", "MANIFEST"]
 
 
 def generate_world(out_dir, *, seed: int = 0, size="small", action_noise: float = 0.0,
-                   progress: bool = True, tokenizer_from: str | None = None) -> dict:
+                   progress: bool = True) -> dict:
     """Write a complete world into `out_dir` (see `generate.generate_world`)."""
     from ecot_jax.synthetic import generate   # TensorFlow is imported only when generating
-    return generate.generate_world(out_dir, seed=seed, size=size, action_noise=action_noise, progress=progress,
-                                   tokenizer_from=tokenizer_from)
+    return generate.generate_world(out_dir, seed=seed, size=size, action_noise=action_noise, progress=progress)
 
 _PARTIAL = ".partial-"
 
@@ -55,21 +54,11 @@ def read_manifest(root) -> dict:
         return json.load(f)
 
 
-def _tokenizer_sha(tokenizer_from: str | None) -> str | None:
-    if not tokenizer_from:
-        return None
-    return tokenizer_digest(tokenizer_from)
-
-
-def _check_matches(root: Path, manifest: dict, seed, sizes: WorldSize | None, action_noise=None,
-                   tokenizer_from: str | None = None) -> None:
-    options = manifest.get("options", {})
+def _check_matches(root: Path, manifest: dict, seed, sizes: WorldSize | None, action_noise=None) -> None:
     wanted = {"seed": seed, "sizes": None if sizes is None else dataclasses.asdict(sizes),
-              "action_noise": None if action_noise is None else float(action_noise),
-              "tokenizer": _tokenizer_sha(tokenizer_from)}
+              "action_noise": None if action_noise is None else float(action_noise)}
     found = {"seed": manifest.get("seed"), "sizes": manifest.get("sizes"),
-             "action_noise": float(options.get("action_noise", 0.0)),
-             "tokenizer": (options.get("tokenizer_from") or {}).get("sha256", "trained on the world's own text")}
+             "action_noise": float(manifest.get("options", {}).get("action_noise", 0.0))}
     for key, value in wanted.items():
         if value is not None and value != found[key]:
             raise ValueError(f"{root} already holds a synthetic world with {key}={found[key]}, not the "
@@ -91,16 +80,12 @@ def _remove_stale_partials(root: Path) -> None:
 def ensure_for_config(data_config):
     """`ensure_synthetic` for a run's `config.data`: its `root`, sized by `synthetic_episodes`; with
     `synthetic_action_noise` K > 0 the world holds `bridge_noisy` recorded at K (a world made
-    with another K is an error); 0 asks for no recovery data and accepts a world that has some.
-    `synthetic_tokenizer_from` (a tokenizer folder) is the world's tokenizer instead of one trained
-    on its text (a world made with another tokenizer is an error)."""
+    with another K is an error); 0 asks for no recovery data and accepts a world that has some."""
     episodes = int(data_config.get("synthetic_episodes", 0) or 0)
     vlm_rows = int(data_config.get("synthetic_vlm_rows", 0) or 0)
     action_noise = float(data_config.get("synthetic_action_noise", 0.0) or 0.0)
     size = resolve_size("small", episodes or None, vlm_rows=vlm_rows or None) if episodes or vlm_rows else None
-    tokenizer_from = data_config.get("synthetic_tokenizer_from", "") or None
-    return ensure_synthetic(data_config.root, size=size, action_noise=action_noise if action_noise > 0 else None,
-                            tokenizer_from=tokenizer_from)
+    return ensure_synthetic(data_config.root, size=size, action_noise=action_noise if action_noise > 0 else None)
 
 
 def ensure_if_synthetic(data_config) -> bool:
@@ -115,11 +100,11 @@ def ensure_if_synthetic(data_config) -> bool:
 
 
 def ensure_synthetic(root, *, seed: int | None = None, size: str | WorldSize | None = None,
-                     action_noise: float | None = None, progress: bool = True, tokenizer_from: str | None = None):
+                     action_noise: float | None = None, progress: bool = True):
     """Return `root` holding a complete synthetic world, generating it first if needed.
 
     Idempotent: a complete world (its manifest exists) is returned untouched; `seed`/`size`/
-    `action_noise` / `tokenizer_from` given explicitly must match it (ValueError otherwise). A world written by
+    `action_noise` given explicitly must match it (ValueError otherwise). A world written by
     another version of the generator is regenerated with its own seed, sizes and options. Atomic: the world is generated
     in a hidden sibling folder and renamed onto `root`, so an interrupted run never leaves a
     half world at `root` (its leftover partial folder is removed by the next call).
@@ -130,7 +115,7 @@ def ensure_synthetic(root, *, seed: int | None = None, size: str | WorldSize | N
     outdated = None
     if (root_path / MANIFEST).is_file():
         manifest = read_manifest(root_path)
-        _check_matches(root_path, manifest, seed, sizes, action_noise, tokenizer_from)
+        _check_matches(root_path, manifest, seed, sizes, action_noise)
         if manifest.get("generator_version") == GENERATOR_VERSION:
             return root
         outdated = manifest
@@ -140,8 +125,6 @@ def ensure_synthetic(root, *, seed: int | None = None, size: str | WorldSize | N
         sizes = WorldSize(**manifest["sizes"]) if sizes is None else sizes
         if action_noise is None:
             action_noise = manifest.get("options", {}).get("action_noise", 0.0)
-        if tokenizer_from is None:
-            tokenizer_from = (manifest.get("options", {}).get("tokenizer_from") or {}).get("path")
     elif root_path.exists() and (not root_path.is_dir() or any(root_path.iterdir())):
         raise FileExistsError(
             f"{root_path} exists but holds no {MANIFEST}, so it is not a synthetic world (an "
@@ -153,7 +136,7 @@ def ensure_synthetic(root, *, seed: int | None = None, size: str | WorldSize | N
     try:
         generate_world(str(partial), seed=0 if seed is None else seed,
                        size=sizes if sizes is not None else (size or "small"),
-                       action_noise=float(action_noise or 0.0), progress=progress, tokenizer_from=tokenizer_from)
+                       action_noise=float(action_noise or 0.0), progress=progress)
         if outdated is not None:
             # Two renames: at every moment `root` is either the old or the new complete world
             # (or, for an instant, absent); the old one is deleted only after the swap.
@@ -168,8 +151,7 @@ def ensure_synthetic(root, *, seed: int | None = None, size: str | WorldSize | N
     except OSError:
         if (root_path / MANIFEST).is_file() and \
                 read_manifest(root_path).get("generator_version") == GENERATOR_VERSION:
-            _check_matches(root_path, read_manifest(root_path), seed, sizes, action_noise,
-                           tokenizer_from)   # another process won
+            _check_matches(root_path, read_manifest(root_path), seed, sizes, action_noise)   # another process won
             return root
         raise
     finally:

@@ -41,8 +41,6 @@ def main(argv=None) -> int:
     parser.add_argument("--size", choices=sorted(SIZES), default="small")
     parser.add_argument("--action_noise", type=float, default=None,
                         help="noise std in the expert's full steps for the bridge_noisy recovery data (default 0: none)")
-    parser.add_argument("--tokenizer_from", default=None, metavar="DIR",
-                        help="use this tokenizer folder (e.g. a shipped base's) instead of training one on the world's text")
     parser.add_argument("--dagger", default=None, metavar="CHECKPOINT",
                         help="add a DAgger round to the world at --out, driven by this checkpoint's policy")
     parser.add_argument("--max_steps", type=int, default=None, help="DAgger: stop each episode after this many steps")
@@ -62,8 +60,7 @@ def main(argv=None) -> int:
     size = args.size if args.episodes is None and args.vlm_rows is None else \
         resolve_size(args.size, args.episodes, vlm_rows=args.vlm_rows)
     start = time.time()
-    ensure_synthetic(args.out, seed=args.seed, size=size, action_noise=args.action_noise, progress=True,
-                     tokenizer_from=args.tokenizer_from)
+    ensure_synthetic(args.out, seed=args.seed, size=size, action_noise=args.action_noise, progress=True)
     manifest = read_manifest(args.out)
     print(f"synthetic world at {args.out} ({time.time() - start:.1f}s):")
     print(json.dumps({"seed": manifest["seed"], "sizes": manifest["sizes"], "options": manifest.get("options"),

@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
 from typing import Callable
 
 import numpy as np
@@ -24,10 +23,9 @@ import tensorflow_datasets as tfds
 from tqdm.auto import tqdm
 
 from ecot_jax.synthetic import schemas
-from ecot_jax.text.tokenizer import TOKENIZER_FILES
 from ecot_jax.synthetic.layout import (DATASET_VERSIONS, EPISODES_PER_FILE, FILE_PREFIXES,
                                             GENERATOR_VERSION, MANIFEST, NOISY_DATASET, REASONING_JSONS,
-                                            WorldSize, resolve_size, tokenizer_digest)
+                                            WorldSize, resolve_size)
 from ecot_jax.synthetic.reasoning import chain_corpus, episode_record
 from ecot_jax.sim.render import render_view, visible_boxes
 from ecot_jax.synthetic.rlds_writer import write_tfds
@@ -164,26 +162,15 @@ def _split(items: list, counts: dict[str, int]) -> dict[str, list]:
     return out
 
 
-def _copy_tokenizer(source: str, target: str) -> None:
-    os.makedirs(target)
-    for name in TOKENIZER_FILES:
-        if os.path.isfile(os.path.join(source, name)):
-            shutil.copyfile(os.path.join(source, name), os.path.join(target, name))
-
-
 def generate_world(out_dir: str, *, seed: int = 0, size: str | WorldSize = "small",
-                   action_noise: float = 0.0, progress: bool = True, tokenizer_from: str | None = None) -> dict:
+                   action_noise: float = 0.0, progress: bool = True) -> dict:
     """Write a complete world into `out_dir` (created; must not hold one already) and return
-    its manifest. Deterministic in (seed, size, action_noise, tokenizer_from). With `action_noise`
-    K > 0 the world also holds `bridge_noisy`: as many training episodes as bridge_orig's train
-    split, recorded while the env executes the expert's action plus noise of K x the full step,
-    each step labelled with the expert's clean action (DART), with its own reasoning JSON.
-    `tokenizer_from` (a tokenizer folder, e.g. a shipped base's) is copied in as the world's
-    tokenizer instead of training one on its text, so a checkpoint trained with that tokenizer
-    fine-tunes on this world; the manifest records its digest."""
+    its manifest. Deterministic in (seed, size, action_noise). With `action_noise` K > 0 the world
+    also holds `bridge_noisy`: as many training episodes as bridge_orig's train split, recorded
+    while the env executes the expert's action plus noise of K x the full step, each step labelled
+    with the expert's clean action (DART), with its own reasoning JSON."""
     if not action_noise >= 0.0:
         raise ValueError(f"action_noise must be >= 0 (a multiple of the expert's full step); got {action_noise}")
-    given_tokenizer = None if not tokenizer_from else tokenizer_digest(tokenizer_from)
     sizes = resolve_size(size)
     os.makedirs(out_dir, exist_ok=True)
     if os.path.exists(os.path.join(out_dir, MANIFEST)):
@@ -258,21 +245,15 @@ def generate_world(out_dir: str, *, seed: int = 0, size: str | WorldSize = "smal
     bar.update(sizes.vlm_rows - sum(1 for r in rows if "image" in r))
 
     bar.set_postfix_str("tokenizer")
-    if given_tokenizer is None:
-        from ecot_jax.text.tokenizer import train_tiny_tokenizer  # the text layer owns tokenizers
-        train_tiny_tokenizer(_tokenizer_corpus(records, texts, row_texts(rows)),
-                             os.path.join(out_dir, "tokenizer"), vocab_size=1024)
-    else:
-        _copy_tokenizer(tokenizer_from, os.path.join(out_dir, "tokenizer"))
+    from ecot_jax.text.tokenizer import train_tiny_tokenizer  # the text layer owns tokenizers
+    train_tiny_tokenizer(_tokenizer_corpus(records, texts, row_texts(rows)),
+                         os.path.join(out_dir, "tokenizer"), vocab_size=1024)
     bar.close()
-    options = {"action_noise": float(action_noise)}
-    if given_tokenizer is not None:
-        options["tokenizer_from"] = {"path": str(tokenizer_from), "sha256": given_tokenizer}
 
     manifest = {
         "generator": "ecot_jax.synthetic", "generator_version": GENERATOR_VERSION,
         "seed": int(seed), "size": size if isinstance(size, str) else "custom",
-        "sizes": dataclasses.asdict(sizes), "options": options,
+        "sizes": dataclasses.asdict(sizes), "options": {"action_noise": float(action_noise)},
         "datasets": {name: {"version": DATASET_VERSIONS[name],
                             "path": f"tfds/{name}/{DATASET_VERSIONS[name]}", "splits": counts,
                             "made_by": made_by[name],

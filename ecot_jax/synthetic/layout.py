@@ -7,8 +7,6 @@ WorldSize(bridge_episodes=9, fractal_episodes=3, taco_episodes=3, vlm_rows=60)
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import os
 
 MANIFEST = "manifest.json"
 GENERATOR_VERSION = 6         # bump whenever the generated content changes
@@ -67,13 +65,3 @@ def resolve_size(size: "str | WorldSize", episodes: int | None = None, *, vlm_ro
     if vlm_rows is not None:
         chosen = dataclasses.replace(chosen, vlm_rows=vlm_rows)
     return chosen
-
-
-def tokenizer_digest(directory: str | os.PathLike) -> str:
-    """sha256 of a tokenizer directory's tokenizer.json (FileNotFoundError naming it if absent)."""
-    path = os.path.join(directory, "tokenizer.json")
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path} does not exist: --tokenizer_from must be a Hugging Face tokenizer folder "
-                                "(e.g. a shipped base's, data/base_mini) holding tokenizer.json")
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()

@@ -85,9 +85,6 @@ def base_config() -> ml_collections.ConfigDict:
     # train on it with the mixture `synthetic_bridge_ecot_noisy`. 0 = none asked (an existing
     # world's are kept); a world made with another value > 0 is an error, never regenerated.
     c.data.synthetic_action_noise = 0.0
-    # A tokenizer folder the synthetic world uses instead of training one on its text: the
-    # shipped base's, so a run fine-tuning that base reads the same token ids.
-    c.data.synthetic_tokenizer_from = ""
     # Synthetic worlds only: the world's vision-language rows (grounding, colours, counts) when it is
     # generated (0 = the size's own: 60 for "small"); an existing world's count must match.
     c.data.synthetic_vlm_rows = 0
