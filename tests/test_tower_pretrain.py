@@ -32,9 +32,9 @@ def test_cells_name_what_covers_them_and_small_objects_beat_the_table():
 
 
 def test_renders_are_deterministic_and_labelled_at_the_model_size():
-    images, colours, kinds = tower_pretrain.render_frames(6, seed=3, image_size=56, grid=8)
-    again, colours_again, _ = tower_pretrain.render_frames(6, seed=3, image_size=56, grid=8)
-    other, _, _ = tower_pretrain.render_frames(6, seed=4, image_size=56, grid=8)
+    images, colours, kinds, tool_points = tower_pretrain.render_frames(6, seed=3, image_size=56, grid=8)
+    again, colours_again, _, _ = tower_pretrain.render_frames(6, seed=3, image_size=56, grid=8)
+    other, _, _, _ = tower_pretrain.render_frames(6, seed=4, image_size=56, grid=8)
     assert images.shape == (6, 56, 56, 3) and images.dtype == np.uint8
     assert colours.shape == kinds.shape == (6, 8, 8)
     np.testing.assert_array_equal(images, again)
@@ -44,6 +44,13 @@ def test_renders_are_deterministic_and_labelled_at_the_model_size():
     # whether something is there.
     assert ((colours > 0).reshape(6, -1).any(1)).all()
     np.testing.assert_array_equal(colours > 0, kinds > 0)
+    # The tool point is where the gripper is drawn: the gripper's cells lie around it.
+    assert tool_points.shape == (6, 2)
+    for frame in range(6):
+        rows, columns = np.nonzero(colours[frame] == tower_pretrain.colour_class("gripper"))
+        if len(rows):
+            nearest = np.hypot(columns * 7 + 3.5 - tool_points[frame, 0], rows * 7 + 3.5 - tool_points[frame, 1]).min()
+            assert nearest < 14, (frame, nearest)
 
 
 def test_the_stage_trains_the_towers_only_and_learns(random_checkpoint_dir):
@@ -58,7 +65,7 @@ def test_the_stage_trains_the_towers_only_and_learns(random_checkpoint_dir):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert metrics["final_loss"] < metrics["first_loss"]
     accuracy = metrics["held_out_cell_accuracy"]
-    assert set(accuracy) == {"colour", "kind", "row", "column"} and all(0.0 <= v <= 1.0 for v in accuracy.values())
+    assert set(accuracy) == {"colour", "kind", "row", "column", "gripper_offset"} and all(0.0 <= v <= 1.0 for v in accuracy.values())
     assert metrics["held_out_frames"] == SETTINGS.frames
 
 

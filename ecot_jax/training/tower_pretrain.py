@@ -7,11 +7,12 @@ the base's towers are first taught to see this world: a dense, per-patch objecti
 training scenes. Each patch is split into cells of `CELL_PIXELS` (a 28-px patch into 4 x 4), and a linear head on the
 patch's two tower tokens (DINOv2's and SigLIP's channels, as the projector sees them) names what
 covers each cell: its colour (or the gripper, or nothing) and its kind (ball, block, bowl, plate,
-the gripper, or nothing), and which row and column of the image the patch is in. A token that
-answers this knows which colours and kinds are in its patch, where inside the patch they are and
-where the patch is, which is what a policy needs to put the gripper on an object. (The position
-matters on its own: at the random init a patch's column is barely readable off its token, a
-linear R^2 of 0.10, and the LLM's rotary positions shape its attention, not the values it reads.)
+the gripper, or nothing), which row and column of the image the patch is in, and how many patches
+away the gripper's tool point is along each image axis. A token that answers this knows which
+colours and kinds are in its patch, where inside the patch they are, where the patch is and where
+the gripper is from there: what a policy needs to move the gripper onto an object. (Position
+matters on its own: at the random init a patch's column is barely readable off its token, a linear
+R^2 of 0.10, and the LLM's rotary positions shape its attention, not the values it reads.)
 
 Only what training may show is rendered: scenes from `sim.tasks.training_scene` (no held-out
 colour x kind pair, training object counts) seen by the cameras of the training datasets (Bridge's
@@ -53,7 +54,7 @@ CELL_PIXELS = 7                 # cell side in the model's pixels: a 28-px patch
 BACKGROUND_HANDICAP = 3.0
 # Cells with something in them weigh this much more in the loss: most of a frame is table.
 OBJECT_WEIGHT = 4.0
-VERSION = 2                     # bump when the renders or the objective change (new cache keys)
+VERSION = 3                     # bump when the renders or the objective change (new cache keys)
 
 
 def colour_class(name: str) -> int:
@@ -130,13 +131,14 @@ def cell_classes(labels: np.ndarray, objects, grid: int) -> tuple[np.ndarray, np
 
 def render_frames(count: int, seed: int, image_size: int, grid: int, progress=None):
     """`count` rendered training scenes: (images uint8[N, S, S, 3] at the model's size, colour
-    classes uint8[N, grid, grid], kind classes uint8[N, grid, grid])."""
+    classes uint8[N, grid, grid], kind classes uint8[N, grid, grid], the gripper's tool point in
+    the model's pixels f32[N, 2] as (u = column, v = row))."""
     from PIL import Image
 
     from ecot_jax.image_resize import resize_frames
 
     rng = np.random.default_rng([int(seed), 11])
-    images, colours, kinds = [], [], []
+    images, colours, kinds, tool_points = [], [], [], []
     for _ in range(count):
         scene = training_scene(rng)
         camera = _camera(rng)
@@ -147,9 +149,12 @@ def render_frames(count: int, seed: int, image_size: int, grid: int, progress=No
         colour, kind = cell_classes(labels, objects, grid)
         colours.append(colour)
         kinds.append(kind)
+        height, width = view.image.shape[:2]
+        scale = np.array([image_size / width, image_size / height])
+        tool_points.append(camera.project(np.array(gripper.position))[0] * scale)
         if progress is not None:
             progress()
-    return np.stack(images), np.stack(colours), np.stack(kinds)
+    return np.stack(images), np.stack(colours), np.stack(kinds), np.stack(tool_points).astype(np.float32)
 
 
 # --------------------------------------------------------------------------------- training
@@ -168,6 +173,21 @@ def _patch_cells(classes: np.ndarray, patches_per_side: int) -> np.ndarray:
     p = patches_per_side
     c = classes.shape[1] // p
     return classes.reshape(n, p, c, p, c).transpose(0, 1, 3, 2, 4).reshape(n, p * p, c * c).astype(np.int32)
+
+
+def gripper_offsets(tool_points: np.ndarray, patch: int, per_side: int) -> np.ndarray:
+    """f32[N, 2] tool points (model pixels) -> int32[N, P, 2]: for each patch, the gripper's offset
+    from the patch in whole patches along u and v, clipped to the image and shifted to class ids
+    0 .. 2 * per_side - 2 (per_side - 1 = the gripper's own patch).
+
+    >>> gripper_offsets(np.array([[40.0, 10.0]]), patch=28, per_side=2)[0].tolist()  # gripper in patch (row 0, col 1)
+    [[2, 1], [1, 1], [2, 0], [1, 0]]
+    """
+    rows, columns = np.indices((per_side, per_side)).reshape(2, -1)
+    gripper = np.clip(np.floor(tool_points / patch), 0, per_side - 1).astype(np.int32)    # [N, 2] (col, row)
+    du = gripper[:, None, 0] - columns[None, :]
+    dv = gripper[:, None, 1] - rows[None, :]
+    return np.stack([du, dv], -1) + (per_side - 1)
 
 
 def pretrain_towers(params: dict, model_config, settings: StageSettings, progress: bool = True,
@@ -192,39 +212,45 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     per_side, cells = size // patch, (patch // CELL_PIXELS) ** 2
     held_out = max(min(256, settings.frames), settings.frames // 10)
     with tqdm(total=settings.frames + held_out, desc="render", unit="frame", disable=not progress) as bar:
-        images, colours, kinds = render_frames(settings.frames + held_out, settings.seed, size, size // CELL_PIXELS,
-                                               progress=lambda: bar.update(1))
+        images, colours, kinds, tool_points = render_frames(settings.frames + held_out, settings.seed, size,
+                                                            size // CELL_PIXELS, progress=lambda: bar.update(1))
     colours, kinds = _patch_cells(colours, per_side), _patch_cells(kinds, per_side)
+    offsets = gripper_offsets(tool_points, patch, per_side)                    # int32[N, P, 2]
+    rows, columns = (np.indices((per_side, per_side)).reshape(2, -1))
 
     model = VLA(cfg)
     width = sum(getattr(cfg, name).width for name in towers)
     classes = len(COLOUR_CLASSES) + len(KIND_CLASSES)
-    outputs = cells * classes + 2 * per_side   # + the patch's row and column
-    rows, columns = (np.indices((per_side, per_side)).reshape(2, -1))
+    reach = 2 * per_side - 1                    # gripper offsets -(per_side - 1) .. per_side - 1 patches
+    parts = {"cells": cells * classes, "row": per_side, "column": per_side, "offset_u": reach, "offset_v": reach}
+    bounds = np.cumsum([0] + list(parts.values()))
     key = jax.random.PRNGKey(settings.seed)
-    head = {"kernel": jax.random.normal(key, (width, outputs), jnp.float32) * width ** -0.5,
-            "bias": jnp.zeros((outputs,), jnp.float32)}
+    head = {"kernel": jax.random.normal(key, (width, int(bounds[-1])), jnp.float32) * width ** -0.5,
+            "bias": jnp.zeros((int(bounds[-1]),), jnp.float32)}
     trainable = {"towers": {name: params[name] for name in towers}, "head": head}
     fixed = {k: v for k, v in params.items() if k not in towers}
 
-    def logits_of(train, batch_images):
+    def logits_of(train, batch_images) -> dict:
         tower_params = train["towers"] if settings.train_towers else jax.lax.stop_gradient(train["towers"])
         tokens = model.apply({"params": {**fixed, **tower_params}}, batch_images, method=_tower_tokens)
         out = tokens @ train["head"]["kernel"] + train["head"]["bias"]
-        where, out = out[..., cells * classes:], out[..., :cells * classes].reshape(*tokens.shape[:2], cells, classes)
-        return out[..., :len(COLOUR_CLASSES)], out[..., len(COLOUR_CLASSES):], where[..., :per_side], where[..., per_side:]
+        named = {name: out[..., bounds[i]:bounds[i + 1]] for i, name in enumerate(parts)}
+        cell_logits = named.pop("cells").reshape(*tokens.shape[:2], cells, classes)
+        named["colour"], named["kind"] = cell_logits[..., :len(COLOUR_CLASSES)], cell_logits[..., len(COLOUR_CLASSES):]
+        return named
 
-    def loss_fn(train, batch_images, colour, kind):
-        colour_logits, kind_logits, row_logits, column_logits = logits_of(train, batch_images)
+    def loss_fn(train, batch_images, colour, kind, offset):
+        logits = logits_of(train, batch_images)
         weight = jnp.where((colour > 0) | (kind > 0), OBJECT_WEIGHT, 1.0)
-        ce = (optax.softmax_cross_entropy_with_integer_labels(colour_logits, colour)
-              + optax.softmax_cross_entropy_with_integer_labels(kind_logits, kind))
-        # Where the patch is: a policy's direction to an object needs it in the token itself (the
-        # LLM's rotary positions reach its attention scores, not the values it reads).
-        place = (optax.softmax_cross_entropy_with_integer_labels(row_logits, jnp.broadcast_to(rows, row_logits.shape[:2]))
-                 + optax.softmax_cross_entropy_with_integer_labels(column_logits,
-                                                                   jnp.broadcast_to(columns, column_logits.shape[:2])))
-        return (ce * weight).sum() / weight.sum() + place.mean()
+        ce = optax.softmax_cross_entropy_with_integer_labels
+        what = ce(logits["colour"], colour) + ce(logits["kind"], kind)
+        # Where the patch is and where the gripper is from it: a policy's direction to an object
+        # needs both in the object's own token (the LLM's rotary positions shape its attention,
+        # not the values it reads).
+        shape = logits["row"].shape[:2]
+        where = (ce(logits["row"], jnp.broadcast_to(rows, shape)) + ce(logits["column"], jnp.broadcast_to(columns, shape))
+                 + ce(logits["offset_u"], offset[..., 0]) + ce(logits["offset_v"], offset[..., 1]))
+        return (what * weight).sum() / weight.sum() + where.mean()
 
     schedule = optax.warmup_cosine_decay_schedule(0.0, settings.learning_rate, min(200, settings.steps // 10 + 1),
                                                   settings.steps)
@@ -232,31 +258,33 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     opt_state = optimizer.init(trainable)
 
     @jax.jit
-    def step(train, opt_state, batch_images, colour, kind):
-        loss, grads = jax.value_and_grad(loss_fn)(train, batch_images, colour, kind)
+    def step(train, opt_state, batch_images, colour, kind, offset):
+        loss, grads = jax.value_and_grad(loss_fn)(train, batch_images, colour, kind, offset)
         updates, opt_state = optimizer.update(grads, opt_state, train)
         return optax.apply_updates(train, updates), opt_state, loss
 
     @jax.jit
     def predict(train, batch_images):
-        colour_logits, kind_logits, row_logits, column_logits = logits_of(train, batch_images)
-        return colour_logits.argmax(-1), kind_logits.argmax(-1), row_logits.argmax(-1), column_logits.argmax(-1)
+        return {name: value.argmax(-1) for name, value in logits_of(train, batch_images).items()}
 
     def accuracy(train) -> dict:
-        hits = {"colour": 0, "kind": 0, "row": 0, "column": 0}
-        total = patches = 0
+        """Held-out accuracy: colour and kind over cells with something in them; row, column and
+        the gripper offset (both axes right) over every patch."""
+        hits = dict.fromkeys(("colour", "kind", "row", "column", "gripper_offset"), 0)
+        occupied_cells = patches = 0
         for start in range(settings.frames, settings.frames + held_out, 64):
             stop = min(start + 64, settings.frames + held_out)
-            colour_hat, kind_hat, row_hat, column_hat = (np.asarray(x) for x in predict(train, images[start:stop]))
+            guess = {k: np.asarray(v) for k, v in predict(train, images[start:stop]).items()}
             occupied = (colours[start:stop] > 0) | (kinds[start:stop] > 0)
-            hits["colour"] += int(((colour_hat == colours[start:stop]) & occupied).sum())
-            hits["kind"] += int(((kind_hat == kinds[start:stop]) & occupied).sum())
-            hits["row"] += int((row_hat == rows).sum())
-            hits["column"] += int((column_hat == columns).sum())
-            total += int(occupied.sum())
-            patches += row_hat.size
-        return {"colour": hits["colour"] / max(total, 1), "kind": hits["kind"] / max(total, 1),
-                "row": hits["row"] / patches, "column": hits["column"] / patches}
+            hits["colour"] += int(((guess["colour"] == colours[start:stop]) & occupied).sum())
+            hits["kind"] += int(((guess["kind"] == kinds[start:stop]) & occupied).sum())
+            hits["row"] += int((guess["row"] == rows).sum())
+            hits["column"] += int((guess["column"] == columns).sum())
+            hits["gripper_offset"] += int(((guess["offset_u"] == offsets[start:stop, :, 0])
+                                           & (guess["offset_v"] == offsets[start:stop, :, 1])).sum())
+            occupied_cells += int(occupied.sum())
+            patches += guess["row"].size
+        return {name: hits[name] / max(occupied_cells if name in ("colour", "kind") else patches, 1) for name in hits}
 
     rng = np.random.default_rng([settings.seed, 12])
     began = time.perf_counter()
@@ -264,7 +292,8 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     with tqdm(total=settings.steps, desc="vision stage", unit="step", disable=not progress) as bar:
         for index in range(settings.steps):
             pick = rng.integers(0, settings.frames, settings.batch)
-            trainable, opt_state, loss = step(trainable, opt_state, images[pick], colours[pick], kinds[pick])
+            trainable, opt_state, loss = step(trainable, opt_state, images[pick], colours[pick], kinds[pick],
+                                              offsets[pick])
             if index % 50 == 0 or index == settings.steps - 1:
                 losses.append(float(loss))
                 bar.set_postfix(loss=f"{losses[-1]:.3f}")
@@ -273,7 +302,8 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     metrics = {"steps": settings.steps, "frames": settings.frames, "held_out_frames": held_out,
                "first_loss": losses[0], "final_loss": losses[-1], "held_out_cell_accuracy": after, "seconds": time.perf_counter() - began}
     log(f"vision stage: held-out cell accuracy colour {after['colour']:.3f}, kind {after['kind']:.3f} "
-        f"(cells with something in them); patch row {after['row']:.3f}, column {after['column']:.3f}; loss {losses[-1]:.3f}, {metrics['seconds']:.0f} s")
+        f"(cells with something in them); patch row {after['row']:.3f}, column {after['column']:.3f}, "
+        f"gripper offset {after['gripper_offset']:.3f}; loss {losses[-1]:.3f}, {metrics['seconds']:.0f} s")
     out = dict(params)
     out.update({name: jax.device_get(trainable["towers"][name]) for name in towers})
     return out, metrics
