@@ -34,3 +34,19 @@ def test_target_and_container_are_the_objects_in_the_order_the_instruction_names
     points = load_tool("perception_probe").frame_points(frame)
     assert points["target"] == (105.0, 110.0) and points["container"] == (5.0, 5.0)
     assert points["gripper"] == (10.0, 20.0) and points["the green block"] == (55.0, 55.0)
+
+
+def test_patch_position_reads_a_position_code_and_not_its_absence(load_tool):
+    """Tokens that carry a code of their patch give R^2 ~1 for row and column; tokens that are only
+    content (the same for every patch, plus noise) give ~0."""
+    probe = load_tool("perception_probe")
+    rng = np.random.default_rng(1)
+    frames, patches, width = 18, 16, 24   # wider than the grid: a random code per patch is linearly decodable
+    episode = np.arange(frames)
+    code = rng.normal(size=(patches, width))
+    coded = np.tile(code, (frames, 1, 1)) + 0.05 * rng.normal(size=(frames, patches, width))
+    blind = np.tile(rng.normal(size=(1, 1, width)), (frames, patches, 1)) + rng.normal(size=(frames, patches, width))
+    seen = probe.patch_position(coded.reshape(frames, -1), episode, patches)
+    unseen = probe.patch_position(blind.reshape(frames, -1), episode, patches)
+    assert seen["row"] > 0.95 and seen["column"] > 0.95
+    assert unseen["row"] < 0.25 and unseen["column"] < 0.25

@@ -151,6 +151,32 @@ def probe(features: np.ndarray, target: np.ndarray, episode: np.ndarray) -> dict
             "frames": int(test.sum()), "alpha": alpha}
 
 
+def patch_position(tokens: np.ndarray, episode: np.ndarray, patches: int) -> dict:
+    """Does each image token hold where its own patch is? Ridge from one token f[D] to its patch's
+    (row, column) in the square grid, fitted on the fit episodes' tokens and scored on the rest:
+    R^2 per axis. A policy reads an object's position off the object's own token, since the LLM's
+    rotary positions shape its attention, not the values it reads.
+
+    >>> rng = np.random.default_rng(0); code = rng.normal(size=(4, 8))     # a token = its patch's code + noise
+    >>> tokens = np.tile(code, (12, 1, 1)) + 0.01 * rng.normal(size=(12, 4, 8))
+    >>> {k: round(v, 2) for k, v in patch_position(tokens.reshape(12, -1), np.arange(12), 4).items()}
+    {'row': 1.0, 'column': 1.0}
+    """
+    side = int(round(patches ** 0.5))
+    x = tokens.reshape(len(tokens), patches, -1)
+    where = np.stack(np.indices((side, side)).reshape(2, -1), -1).astype(np.float64)     # [P, 2] (row, col)
+    fit_eps, _ = _split(np.unique(episode))
+    fit = np.isin(episode, fit_eps)
+    train, test = x[fit].reshape(-1, x.shape[-1]), x[~fit].reshape(-1, x.shape[-1])
+    y_train, y_test = np.tile(where, (int(fit.sum()), 1)), np.tile(where, (int((~fit).sum()), 1))
+    mean, scale = train.mean(0), train.std(0) + 1e-9
+    z = (train - mean) / scale
+    coef = np.linalg.solve(z.T @ z + 1.0 * np.eye(z.shape[1]), z.T @ (y_train - y_train.mean(0)))
+    predicted = ((test - mean) / scale) @ coef + y_train.mean(0)
+    r2 = 1 - ((predicted - y_test) ** 2).sum(0) / ((y_test - y_test.mean(0)) ** 2).sum(0)
+    return {"row": float(r2[0]), "column": float(r2[1])}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoints", required=True, help="comma-separated checkpoint directories (DIR@STEP for "
@@ -164,6 +190,8 @@ def main(argv=None) -> int:
                         help="probe the top K principal components, each at unit variance (0: the raw tokens)")
     parser.add_argument("--layer", choices=("projector", "towers"), default="projector",
                         help="the image tokens the LLM sees, or the towers' output before the projector")
+    parser.add_argument("--patch_position", action="store_true",
+                        help="also probe whether each token holds its own patch's row and column")
     parser.add_argument("--json", action="store_true")
     parser.add_argument(quiet.VERBOSE_FLAG, action="store_true", help=quiet.VERBOSE_HELP)
     args = parser.parse_args(argv)
@@ -184,8 +212,15 @@ def main(argv=None) -> int:
     if args.whiten:
         sides = {side: whitened(x, episode, args.whiten) for side, x in sides.items()}
     results = {side: {name: probe(x, targets[name], episode) for name in names} for side, x in sides.items()}
+    positions = {}
+    if args.patch_position:
+        tower = meta.model.dino or meta.model.siglip
+        patches = (tower.image_size // tower.patch_size) ** 2
+        positions = {side: patch_position(x, episode, patches) for side, x in sides.items()
+                     if side != "pixels 16x16" and not args.whiten}
     if args.json:
-        print(json.dumps({"frames": len(images), "episodes": int(episode.max() + 1), "results": results}, indent=1))
+        print(json.dumps({"frames": len(images), "episodes": int(episode.max() + 1), "results": results,
+                          "patch_position": positions}, indent=1))
         return 0
     print(f"{len(images)} held-out frames of {episode.max() + 1} episodes; R^2 / mean error in px "
           "(the mean position's error in brackets)")
@@ -193,6 +228,8 @@ def main(argv=None) -> int:
         cells = [f"{name}: " + ("-" if r is None else f"R^2 {r['r2']:+.2f}, {r['px_error']:.1f} px "
                                 f"[{r['mean_px_error']:.1f}]") for name, r in rows.items()]
         print(f"  {side}: " + "; ".join(cells))
+    for side, r2 in positions.items():
+        print(f"  {side}: each token's own patch: row R^2 {r2['row']:+.2f}, column R^2 {r2['column']:+.2f}")
     return 0
 
 
