@@ -1,4 +1,4 @@
-"""The vision stage (ecot_jax/training/tower_pretrain.py): what each cell is labelled, that the renders
+"""The vision stage (ecot_jax/training/tower_pretrain.py, tower_targets.py): what each cell is labelled, that the renders
 are deterministic training scenes, that training moves the towers and nothing else and learns, and that
 a config with tower_pretrain.steps > 0 makes the pretrained init once and reuses it."""
 
@@ -9,7 +9,7 @@ import pytest
 from ecot_jax.checkpoints import load_checkpoint
 from ecot_jax.sim.render import GRIPPER_LABEL
 from ecot_jax.sim.world import TableObject
-from ecot_jax.training import config_defaults, tower_pretrain
+from ecot_jax.training import config_defaults, tower_pretrain, tower_targets
 from ecot_jax.training.config_validation import ConfigError, validate_config
 
 SETTINGS = tower_pretrain.StageSettings(steps=40, batch=8, frames=48, learning_rate=3e-3)
@@ -22,19 +22,19 @@ def test_cells_name_what_covers_them_and_small_objects_beat_the_table():
     labels[7:8, 0:7] = 2                      # 1/7 of cell (1, 0): the table wins there
     labels[0:7, 7:14] = GRIPPER_LABEL
     objects = [TableObject("ball", "red", (0, 0, 0)), TableObject("bowl", "blue", (0, 0, 0))]
-    colour, kind = tower_pretrain.cell_classes(labels, objects, grid=2)
-    names = [[tower_pretrain.COLOUR_CLASSES[c] for c in row] for row in colour]
-    kinds = [[tower_pretrain.KIND_CLASSES[k] for k in row] for row in kind]
+    colour, kind = tower_targets.cell_classes(labels, objects, grid=2)
+    names = [[tower_targets.COLOUR_CLASSES[c] for c in row] for row in colour]
+    kinds = [[tower_targets.KIND_CLASSES[k] for k in row] for row in kind]
     assert names == [["red", "gripper"], ["none", "blue"]]
     assert kinds == [["ball", "gripper"], ["none", "bowl"]]
     with pytest.raises(ValueError, match="multiple of 3"):
-        tower_pretrain.cell_classes(labels, objects, grid=3)
+        tower_targets.cell_classes(labels, objects, grid=3)
 
 
 def test_renders_are_deterministic_and_labelled_at_the_model_size():
-    images, colours, kinds, tool_points = tower_pretrain.render_frames(6, seed=3, image_size=56, grid=8)
-    again, colours_again, _, _ = tower_pretrain.render_frames(6, seed=3, image_size=56, grid=8)
-    other, _, _, _ = tower_pretrain.render_frames(6, seed=4, image_size=56, grid=8)
+    images, colours, kinds, tool_points = tower_targets.render_frames(6, seed=3, image_size=56, grid=8)
+    again, colours_again, _, _ = tower_targets.render_frames(6, seed=3, image_size=56, grid=8)
+    other, _, _, _ = tower_targets.render_frames(6, seed=4, image_size=56, grid=8)
     assert images.shape == (6, 56, 56, 3) and images.dtype == np.uint8
     assert colours.shape == kinds.shape == (6, 8, 8)
     np.testing.assert_array_equal(images, again)
@@ -47,7 +47,7 @@ def test_renders_are_deterministic_and_labelled_at_the_model_size():
     # The tool point is where the gripper is drawn: the gripper's cells lie around it.
     assert tool_points.shape == (6, 2)
     for frame in range(6):
-        rows, columns = np.nonzero(colours[frame] == tower_pretrain.colour_class("gripper"))
+        rows, columns = np.nonzero(colours[frame] == tower_targets.colour_class("gripper"))
         if len(rows):
             nearest = np.hypot(columns * 7 + 3.5 - tool_points[frame, 0], rows * 7 + 3.5 - tool_points[frame, 1]).min()
             assert nearest < 14, (frame, nearest)

@@ -4,20 +4,15 @@ come pretrained (DINOv2, SigLIP) before any robot data.
 No pretrained towers exist at the `mini` size, and trained from their random init by the action
 loss alone the towers throw away where things are (docs/results.md, "The mini-OpenVLA base"). So
 the base's towers are first taught to see this world: a dense, per-patch objective on rendered
-training scenes. Each patch is split into cells of `CELL_PIXELS` (a 28-px patch into 4 x 4), and a linear head on the
-patch's two tower tokens (DINOv2's and SigLIP's channels, as the projector sees them) names what
-covers each cell: its colour (or the gripper, or nothing) and its kind (ball, block, bowl, plate,
-the gripper, or nothing), which row and column of the image the patch is in, and how many patches
-away the gripper's tool point is along each image axis. A token that answers this knows which
-colours and kinds are in its patch, where inside the patch they are, where the patch is and where
-the gripper is from there: what a policy needs to move the gripper onto an object. (Position
-matters on its own: at the random init a patch's column is barely readable off its token, a linear
-R^2 of 0.10, and the LLM's rotary positions shape its attention, not the values it reads.)
-
-Only what training may show is rendered: scenes from `sim.tasks.training_scene` (no held-out
-colour x kind pair, training object counts) seen by the cameras of the training datasets (Bridge's
-main camera at the training view, fractal's and taco's static cameras), never the OOD view. The
-gripper is placed anywhere over the workspace, open or closed, sometimes holding an object.
+training scenes (`training.tower_targets`). A linear head on each patch's two tower tokens
+(DINOv2's and SigLIP's channels, as the projector sees them) names what covers each 7-px cell of
+the patch (its colour, or the gripper, or nothing; its kind), which row and column of the image
+the patch is in, and how many patches away the gripper's tool point is along each image axis. A
+token that answers this knows which colours and kinds are in its patch, where inside the patch
+they are, where the patch is and where the gripper is from there: what a policy needs to move the
+gripper onto an object. (Position matters on its own: at the random init a patch's column is not
+readable off its token, a linear R^2 of 0.06, and the LLM's rotary positions shape its attention,
+not the values it reads.)
 
     python -m ecot_jax.training.tower_pretrain --init=data/base_world/checkpoints/openvla-mini-KEY \\
         --out=runs/towers --steps=3000
@@ -25,9 +20,6 @@ gripper is placed anywhere over the workspace, open or closed, sometimes holding
 `ensure_pretrained_towers` is what a config with `config.tower_pretrain.steps > 0` runs at start:
 the init checkpoint with its towers pretrained, written once to `DATA_ROOT/checkpoints/` under a
 key of the init and the stage's settings, and reused after.
-
->>> colour_class("gripper"), kind_class("bowl")
-(1, 4)
 """
 
 from __future__ import annotations
@@ -35,34 +27,17 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 
-from ecot_jax.sim import cameras
-from ecot_jax.sim.render import GRIPPER_LABEL, GripperPose, render_view
-from ecot_jax.sim.tasks import training_scene
-from ecot_jax.sim.world import COLOURS, CONTAINER_KINDS, KIND_HEIGHT, PICKABLE_KINDS, WORKSPACE_X, WORKSPACE_Y
+from ecot_jax.training.tower_targets import (CELL_PIXELS, COLOUR_CLASSES, KIND_CLASSES, gripper_offsets,
+                                             patch_cells, render_frames)
 
-COLOUR_CLASSES = ("none", "gripper") + tuple(COLOURS)
-KIND_CLASSES = ("none", "gripper") + PICKABLE_KINDS + CONTAINER_KINDS
-CELL_PIXELS = 7                 # cell side in the model's pixels: a 28-px patch has 4 x 4 cells, a 14-px one 2 x 2
-# A cell is named after an object (or the gripper) covering at least this share of it; the table
-# needs three times as many pixels to win, so a small object's edge cells still name it.
-BACKGROUND_HANDICAP = 3.0
 # Cells with something in them weigh this much more in the loss: most of a frame is table.
 OBJECT_WEIGHT = 4.0
 VERSION = 3                     # bump when the renders or the objective change (new cache keys)
-
-
-def colour_class(name: str) -> int:
-    return COLOUR_CLASSES.index(name)
-
-
-def kind_class(name: str) -> int:
-    return KIND_CLASSES.index(name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,86 +52,6 @@ class StageSettings:
     train_towers: bool = True   # False: the head alone learns (what a linear read of the init's tokens gets)
 
 
-def _camera(rng: np.random.Generator):
-    """Training datasets' static cameras: Bridge's main camera (training view) most of the time."""
-    draw = rng.random()
-    if draw < 0.7:
-        return cameras.bridge_main_camera(rng, "train")
-    if draw < 0.85:
-        return cameras.fractal_camera(rng)
-    return cameras.taco_static_camera(rng)
-
-
-def _gripper(rng: np.random.Generator, objects) -> tuple[GripperPose, list]:
-    """A gripper pose over the workspace; a third of the time it holds a pickable object."""
-    pickable = [i for i, o in enumerate(objects) if not o.is_container]
-    x = rng.uniform(WORKSPACE_X[0] - 0.04, WORKSPACE_X[1] + 0.04)
-    y = rng.uniform(WORKSPACE_Y[0] - 0.04, WORKSPACE_Y[1] + 0.04)
-    z = rng.uniform(0.015, 0.20)
-    yaw = rng.uniform(-math.pi / 2, math.pi / 2)
-    if pickable and rng.random() < 1 / 3:
-        index = pickable[int(rng.integers(len(pickable)))]
-        held = objects[index]
-        z = max(z, held.height / 2 + 0.002)
-        objects = list(objects)
-        objects[index] = held.moved_to((x, y, z - KIND_HEIGHT[held.kind] / 2))
-        opening = (2 * held.radius - 0.008) / 0.06
-        return GripperPose((x, y, z), yaw, float(np.clip(opening, 0.0, 1.0))), objects
-    return GripperPose((x, y, z), yaw, float(rng.uniform(0.0, 1.0))), list(objects)
-
-
-def cell_classes(labels: np.ndarray, objects, grid: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pixel labels uint8[S, S] (0 table, i + 1 object i, GRIPPER_LABEL) -> the colour and kind
-    class of each of `grid x grid` cells (uint8[grid, grid] each).
-
-    >>> from ecot_jax.sim.world import TableObject
-    >>> labels = np.zeros((8, 8), np.uint8); labels[:2, :2] = 1; labels[6:, 6:] = GRIPPER_LABEL
-    >>> colour, kind = cell_classes(labels, [TableObject("ball", "red", (0, 0, 0))], grid=4)
-    >>> int(colour[0, 0]) == colour_class("red"), int(kind[3, 3]) == kind_class("gripper"), int(colour[1, 1])
-    (True, True, 0)
-    """
-    size = labels.shape[0]
-    if labels.shape != (size, size) or size % grid:
-        raise ValueError(f"labels {labels.shape}: a square map whose side is a multiple of {grid}")
-    codes = np.where(labels == GRIPPER_LABEL, len(objects) + 1, labels).astype(np.int64)
-    cell = size // grid
-    blocks = codes.reshape(grid, cell, grid, cell).transpose(0, 2, 1, 3).reshape(grid, grid, -1)
-    counts = np.stack([(blocks == c).sum(-1) for c in range(len(objects) + 2)], -1).astype(np.float64)
-    counts[..., 0] /= BACKGROUND_HANDICAP
-    winner = counts.argmax(-1)
-    colour_of = np.array([0] + [colour_class(o.colour) for o in objects] + [colour_class("gripper")], np.uint8)
-    kind_of = np.array([0] + [kind_class(o.kind) for o in objects] + [kind_class("gripper")], np.uint8)
-    return colour_of[winner], kind_of[winner]
-
-
-def render_frames(count: int, seed: int, image_size: int, grid: int, progress=None):
-    """`count` rendered training scenes: (images uint8[N, S, S, 3] at the model's size, colour
-    classes uint8[N, grid, grid], kind classes uint8[N, grid, grid], the gripper's tool point in
-    the model's pixels f32[N, 2] as (u = column, v = row))."""
-    from PIL import Image
-
-    from ecot_jax.image_resize import resize_frames
-
-    rng = np.random.default_rng([int(seed), 11])
-    images, colours, kinds, tool_points = [], [], [], []
-    for _ in range(count):
-        scene = training_scene(rng)
-        camera = _camera(rng)
-        gripper, objects = _gripper(rng, scene.objects)
-        view = render_view(camera, objects, gripper, labels=True)
-        images.append(resize_frames(view.image, image_size))
-        labels = np.asarray(Image.fromarray(view.labels).resize((image_size, image_size), Image.NEAREST))
-        colour, kind = cell_classes(labels, objects, grid)
-        colours.append(colour)
-        kinds.append(kind)
-        height, width = view.image.shape[:2]
-        scale = np.array([image_size / width, image_size / height])
-        tool_points.append(camera.project(np.array(gripper.position))[0] * scale)
-        if progress is not None:
-            progress()
-    return np.stack(images), np.stack(colours), np.stack(kinds), np.stack(tool_points).astype(np.float32)
-
-
 # --------------------------------------------------------------------------------- training
 def _tower_tokens(model, images):
     """f32[B, P, D_dino + D_siglip]: the towers' patch tokens, as the projector receives them."""
@@ -166,34 +61,11 @@ def _tower_tokens(model, images):
     return jnp.concatenate(features, axis=-1)
 
 
-def _patch_cells(classes: np.ndarray, patches_per_side: int) -> np.ndarray:
-    """uint8[N, G, G] cell classes -> int32[N, P, C * C] (C cells per patch side), patches in the
-    towers' row-major order."""
-    n = classes.shape[0]
-    p = patches_per_side
-    c = classes.shape[1] // p
-    return classes.reshape(n, p, c, p, c).transpose(0, 1, 3, 2, 4).reshape(n, p * p, c * c).astype(np.int32)
-
-
-def gripper_offsets(tool_points: np.ndarray, patch: int, per_side: int) -> np.ndarray:
-    """f32[N, 2] tool points (model pixels) -> int32[N, P, 2]: for each patch, the gripper's offset
-    from the patch in whole patches along u and v, clipped to the image and shifted to class ids
-    0 .. 2 * per_side - 2 (per_side - 1 = the gripper's own patch).
-
-    >>> gripper_offsets(np.array([[40.0, 10.0]]), patch=28, per_side=2)[0].tolist()  # gripper in patch (row 0, col 1)
-    [[2, 1], [1, 1], [2, 0], [1, 0]]
-    """
-    rows, columns = np.indices((per_side, per_side)).reshape(2, -1)
-    gripper = np.clip(np.floor(tool_points / patch), 0, per_side - 1).astype(np.int32)    # [N, 2] (col, row)
-    du = gripper[:, None, 0] - columns[None, :]
-    dv = gripper[:, None, 1] - rows[None, :]
-    return np.stack([du, dv], -1) + (per_side - 1)
-
-
 def pretrain_towers(params: dict, model_config, settings: StageSettings, progress: bool = True,
                     log=print) -> tuple[dict, dict]:
     """`(params with trained "dino"/"siglip", metrics)`; everything else in `params` is returned as is.
-    `metrics` holds the held-out cell accuracy (cells with something in them) before and after."""
+    `metrics`: the first and last logged loss and the held-out accuracy of each part of the head
+    (`accuracy` below) on renders the stage never trained on."""
     import jax
     import jax.numpy as jnp
     import optax
@@ -214,7 +86,7 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     with tqdm(total=settings.frames + held_out, desc="render", unit="frame", disable=not progress) as bar:
         images, colours, kinds, tool_points = render_frames(settings.frames + held_out, settings.seed, size,
                                                             size // CELL_PIXELS, progress=lambda: bar.update(1))
-    colours, kinds = _patch_cells(colours, per_side), _patch_cells(kinds, per_side)
+    colours, kinds = patch_cells(colours, per_side), patch_cells(kinds, per_side)
     offsets = gripper_offsets(tool_points, patch, per_side)                    # int32[N, P, 2]
     rows, columns = (np.indices((per_side, per_side)).reshape(2, -1))
 
