@@ -56,7 +56,8 @@ def evaluate(run: str, step: int, data_root: str, episodes: int, offline_episode
             "action_accuracy": reliance.get("accuracy", {}).get("ACTION"),
             "action_reliance": reliance.get("image_reliance", {}).get("ACTION"),
             "action_loss_increase": reliance.get("loss_increase", {}).get("ACTION"),
-            "success": cell["successes"], "episodes": cell["episodes"], "wilson_95": cell["wilson_95"]}
+            "success": cell["successes"], "episodes": cell["episodes"], "wilson_95": cell["wilson_95"],
+            "grasp_rate": cell.get("grasp_rate"), "closest_approach_m": cell.get("median_min_target_distance_m")}
 
 
 def main(argv=None) -> int:
@@ -80,12 +81,14 @@ def main(argv=None) -> int:
         with open(path, "a") as f:
             f.write(json.dumps(record) + "\n")
         done.append(record)
-    print("step   loss    action acc  image reliance  loss increase  closed loop (in_distribution)")
+    print("step   loss    action acc  image reliance  loss increase  closed loop (in_distribution)  grasps  closest")
     for r in sorted(done, key=lambda r: r["step"]):
         fmt = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
         print(f"{r['step']:<6} {fmt(r['loss'], '.3f'):<7} {fmt(r['action_accuracy'], '.3f'):<11} "
               f"{fmt(r['action_reliance'], '+.3f'):<15} {fmt(r['action_loss_increase'], '+.3f'):<14} "
-              f"{r['success']}/{r['episodes']} [{r['wilson_95'][0]:.2f}, {r['wilson_95'][1]:.2f}]")
+              f"{r['success']}/{r['episodes']} [{r['wilson_95'][0]:.2f}, {r['wilson_95'][1]:.2f}]"
+              f"{'':<13} {fmt(r.get('grasp_rate'), '.2f'):<7} "
+              + ("-" if r.get("closest_approach_m") is None else f"{100 * r['closest_approach_m']:.1f} cm"))
     return 0
 
 
