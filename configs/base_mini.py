@@ -1,9 +1,10 @@
 """The shipped mini-OpenVLA base: the `mini` VLA trained as OpenVLA was, without reasoning, on the
 synthetic world's robot mixture (its Bridge, fractal and taco analogues plus Bridge recovery data
 recorded under action noise), co-trained 3:1 with the world's vision-language rows (boxes, gripper
-positions, colours, counts), with its vision towers kept at their init as Prismatic keeps its
-backbone frozen (no pretrained towers exist at this size). ECoT recipes fine-tune it, as ECoT
-fine-tunes OpenVLA-7B.
+positions, colours, counts). No pretrained towers exist at this size, so a vision stage first
+pretrains them on the world's renders (`ecot_jax.training.tower_pretrain`); then they are kept
+frozen, as Prismatic keeps its backbone frozen. ECoT recipes fine-tune it, as ECoT fine-tunes
+OpenVLA-7B.
 
     python train.py --config=configs/base_mini.py --workdir=runs/base_mini        # CPU-hours, resumable
     python train.py --config=configs/base_mini.py:tiny --workdir=runs/base_smoke  # the same path, minutes
@@ -11,7 +12,8 @@ fine-tunes OpenVLA-7B.
 
 The first run generates the world (`data/base_world`: 480 Bridge episodes and as many recovery
 episodes at noise 0.25 x the expert's step, 160 fractal and 160 taco episodes, 12,000
-vision-language rows). Re-running the same --workdir resumes from its newest checkpoint.
+vision-language rows) and the towers' vision stage (5 minutes, cached in the world's
+checkpoints/). Re-running the same --workdir resumes from its newest checkpoint.
 """
 
 from ecot_jax.training import config_defaults
@@ -72,10 +74,11 @@ def get_config(variant: str = ""):
     # it and the actions start to (docs/results.md, "The mini-OpenVLA base"), and a step costs less.
     if variant != "train_towers":
         config.optimizer.frozen = ("dino", "siglip")
-    # First the vision stage: the towers learn to see this world on its own renders (per-patch
-    # colour, kind and position, ecot_jax.training.tower_pretrain), as OpenVLA starts from towers
-    # that are pretrained. Without it, a patch's column is barely readable off its token (linear
-    # R^2 0.10) and the frozen base steers blind sideways (docs/results.md, "The mini-OpenVLA base").
+    # First the vision stage: the towers learn to see this world on its own renders (per patch: the
+    # colour and kind of each cell, where the patch is and where the gripper is from it;
+    # ecot_jax.training.tower_pretrain), as OpenVLA starts from towers that are pretrained. Without
+    # it a patch's column is not readable off its token (linear R^2 0.06) and the frozen base steers
+    # blind sideways (docs/results.md, "The mini-OpenVLA base").
     config.tower_pretrain.steps = 3000
     config.tower_pretrain.frames = 4000
     if variant == "tiny":

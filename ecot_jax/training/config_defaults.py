@@ -104,8 +104,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.optimizer.grad_accum_steps = 1
 
     # The vision stage (ecot_jax.training.tower_pretrain): steps > 0 first pretrains the init's
-    # vision towers on the world's renders (a dense per-patch colour/kind objective), as OpenVLA's
-    # towers come pretrained; the result is cached under data.root/checkpoints/ and is the run's init.
+    # vision towers on the world's renders (a dense per-patch objective: what is where, and where the
+    # gripper is), as OpenVLA's towers come pretrained; the result is cached under
+    # data.root/checkpoints/ and is the run's init.
     c.tower_pretrain = ml_collections.ConfigDict()
     c.tower_pretrain.steps = 0
     c.tower_pretrain.batch = 32
