@@ -97,3 +97,22 @@ def test_a_long_curve_is_thinned_evenly_keeping_its_first_and_last_step(run, loa
     steps = [c["step"] for c in curve]
     assert len(steps) <= 101 and steps[0] == 1 and steps[-1] == 500 and steps == sorted(set(steps))
     assert len(set(b - a for a, b in zip(steps[:-2], steps[1:-1]))) == 1  # an even stride
+
+
+def test_the_shipped_base_in_the_repository_matches_its_manifest_and_imports(tmp_path, load_tool):
+    """data/base_mini, the mini-OpenVLA base the repository carries: every file as its manifest
+    says, within the size limit, and importable as `python -m ecot_jax.hf import` imports it."""
+    from pathlib import Path
+
+    from ecot_jax.checkpoints import load_checkpoint
+    from ecot_jax.convert.importer import import_hf_checkpoint
+
+    tool = load_tool("ship_base")
+    shipped = Path(__file__).resolve().parents[1] / "data" / "base_mini"
+    assert tool.verify(shipped) == []
+    manifest = json.loads((shipped / "manifest.json").read_text())
+    assert manifest["total_bytes"] <= 25e6 and manifest["step"] > 0
+    assert manifest["rebuild"][0].startswith("python train.py --config=configs/base_mini.py")
+    import_hf_checkpoint(shipped, tmp_path / "imported", show_progress=False)
+    _, meta = load_checkpoint(tmp_path / "imported")
+    assert meta.model.dino.patch_size == 28 and "bridge_orig" in meta.norm_stats
