@@ -182,13 +182,12 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
 
 
 # ------------------------------------------------------------------------------ the checkpoint
-def write_checkpoint(out_dir: str | Path, params: dict, init_dir: str | Path, metrics: dict) -> Path:
-    """The init checkpoint at `init_dir` with `params` (its towers pretrained): same meta, tokenizer
+def write_checkpoint(out_dir: str | Path, params: dict, meta, init_dir: str | Path, metrics: dict) -> Path:
+    """The init checkpoint at `init_dir` with `params` (its towers pretrained): its `meta`, tokenizer
     and extras, plus `tower_pretrain.json` (the stage's settings and held-out accuracy). Atomic."""
-    from ecot_jax.checkpoints import Checkpointer, load_checkpoint
+    from ecot_jax.checkpoints import Checkpointer
     from ecot_jax.fileio import atomic_directory
 
-    _, meta = load_checkpoint(init_dir)
     with Checkpointer(init_dir) as source:
         tokenizer, extras = source.tokenizer_dir, source.load_extras()
     out_dir = Path(out_dir)
@@ -242,7 +241,7 @@ def ensure_pretrained_towers(config):
                                f"--out={out}) before a multi-process run")
         params, meta = load_checkpoint(config.init_checkpoint)
         params, metrics = pretrain_towers(params, meta.model, settings)
-        write_checkpoint(out, params, config.init_checkpoint, {"settings": dataclasses.asdict(settings), **metrics})
+        write_checkpoint(out, params, meta, config.init_checkpoint, {"settings": dataclasses.asdict(settings), **metrics})
         how = "made now"
     print(f"init_checkpoint: {out} ({how}: {config.init_checkpoint} with its vision towers pretrained on the world's "
           f"renders for {settings.steps} steps, ecot_jax.training.tower_pretrain)", flush=True)
@@ -273,7 +272,7 @@ def main(argv=None) -> int:
     settings = StageSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(StageSettings)})
     params, meta = load_checkpoint(args.init)
     params, metrics = pretrain_towers(params, meta.model, settings)
-    write_checkpoint(args.out, params, args.init, {"settings": dataclasses.asdict(settings), **metrics})
+    write_checkpoint(args.out, params, meta, args.init, {"settings": dataclasses.asdict(settings), **metrics})
     print(f"wrote {args.out}")
     return 0
 
