@@ -113,3 +113,14 @@ def test_bad_stage_values_are_config_errors():
     config.tower_pretrain.steps = 5
     with pytest.raises(ValueError, match="init_checkpoint"):
         tower_pretrain.ensure_pretrained_towers(config)
+
+
+def test_with_train_towers_off_only_the_head_learns(random_checkpoint_dir):
+    import dataclasses
+
+    params, meta = load_checkpoint(random_checkpoint_dir)
+    settings = dataclasses.replace(SETTINGS, steps=10, train_towers=False)
+    kept, metrics = tower_pretrain.pretrain_towers(params, meta.model, settings, progress=False, log=lambda _: None)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(kept)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))     # no update, no weight decay
+    assert metrics["final_loss"] < metrics["first_loss"]

@@ -66,13 +66,6 @@ def frames_and_targets(data_root: str, statistics: dict, episodes: int):
     return np.stack(images), np.array(episode_index), targets
 
 
-def _tower_features(model, images):
-    features = [tower(images) for tower in (getattr(model, "dino", None), getattr(model, "siglip", None)) if tower]
-    import jax.numpy as jnp
-
-    return jnp.concatenate(features, axis=-1)
-
-
 def image_tokens(checkpoint: str, images: np.ndarray, batch: int = 32, step: int | None = None,
                  layer: str = "projector") -> np.ndarray:
     """f32[N, P * D]: each image's tokens, flattened: the projector's output (what the LLM sees) or
@@ -81,10 +74,11 @@ def image_tokens(checkpoint: str, images: np.ndarray, batch: int = 32, step: int
 
     from ecot_jax.checkpoints import load_checkpoint
     from ecot_jax.models.vla import VLA
+    from ecot_jax.training.tower_pretrain import tower_tokens
 
     params, meta = load_checkpoint(checkpoint, step)
     model = VLA(meta.model.replace(dtype="float32"))
-    method = VLA.patch_embeddings if layer == "projector" else _tower_features
+    method = VLA.patch_embeddings if layer == "projector" else tower_tokens
     embed = jax.jit(lambda p, x: model.apply({"params": p}, x, method=method))
     out = [np.asarray(embed(params, images[i:i + batch])) for i in range(0, len(images), batch)]
     return np.concatenate(out).reshape(len(images), -1)

@@ -53,7 +53,7 @@ class StageSettings:
 
 
 # --------------------------------------------------------------------------------- training
-def _tower_tokens(model, images):
+def tower_tokens(model, images):
     """f32[B, P, D_dino + D_siglip]: the towers' patch tokens, as the projector receives them."""
     import jax.numpy as jnp
 
@@ -99,12 +99,14 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     key = jax.random.PRNGKey(settings.seed)
     head = {"kernel": jax.random.normal(key, (width, int(bounds[-1])), jnp.float32) * width ** -0.5,
             "bias": jnp.zeros((int(bounds[-1]),), jnp.float32)}
-    trainable = {"towers": {name: params[name] for name in towers}, "head": head}
+    # With train_towers False the towers are not optimised at all (no update, no weight decay).
+    tower_params = {name: params[name] for name in towers}
+    trainable = {"towers": tower_params, "head": head} if settings.train_towers else {"head": head}
     fixed = {k: v for k, v in params.items() if k not in towers}
 
     def logits_of(train, batch_images) -> dict:
-        tower_params = train["towers"] if settings.train_towers else jax.lax.stop_gradient(train["towers"])
-        tokens = model.apply({"params": {**fixed, **tower_params}}, batch_images, method=_tower_tokens)
+        tokens = model.apply({"params": {**fixed, **train.get("towers", tower_params)}}, batch_images,
+                             method=tower_tokens)
         out = tokens @ train["head"]["kernel"] + train["head"]["bias"]
         named = {name: out[..., bounds[i]:bounds[i + 1]] for i, name in enumerate(parts)}
         cell_logits = named.pop("cells").reshape(*tokens.shape[:2], cells, classes)
@@ -177,7 +179,7 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
         f"(cells with something in them); patch row {after['row']:.3f}, column {after['column']:.3f}, "
         f"gripper offset {after['gripper_offset']:.3f}; loss {losses[-1]:.3f}, {metrics['seconds']:.0f} s")
     out = dict(params)
-    out.update({name: jax.device_get(trainable["towers"][name]) for name in towers})
+    out.update({name: jax.device_get(trainable.get("towers", tower_params)[name]) for name in towers})
     return out, metrics
 
 
