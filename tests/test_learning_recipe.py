@@ -57,8 +57,9 @@ def test_paper_rows_differ_only_in_the_answer_format(variant):
         assert openvla.data.mixture == "bridge" and openvla.data.reasoning_json == ""
 
 
-def test_closed_loop_recipe_rows_share_world_model_steps_and_optimiser():
-    rows = {row: load("closed_loop_recipe", row) for row in ("ecot", "naive", "baseline")}
+@pytest.mark.parametrize("world", ["", "_recovery"])
+def test_closed_loop_recipe_rows_share_world_model_steps_and_optimiser(world):
+    rows = {row: load("closed_loop_recipe", row + world) for row in ("ecot", "naive", "baseline")}
     ecot = rows["ecot"]
     assert [rows[r].data.chain_layout for r in rows] == ["released", "naive", "none"]
     assert ecot.model.size == "mini" and ecot.data.synthetic_episodes == 720
@@ -70,5 +71,20 @@ def test_closed_loop_recipe_rows_share_world_model_steps_and_optimiser():
         assert other.data.global_batch_size == ecot.data.global_batch_size
         assert other.data.mixture == ecot.data.mixture  # the same episodes; layout drops chains
     assert rows["baseline"].data.max_tokens < rows["naive"].data.max_tokens < ecot.data.max_tokens
-    with pytest.raises(ValueError, match="unknown closed-loop recipe row 'cot'"):
-        load("closed_loop_recipe", "cot")
+    with pytest.raises(ValueError, match=f"unknown closed-loop recipe row 'cot{world}'"):
+        load("closed_loop_recipe", "cot" + world)
+
+
+def test_closed_loop_recipe_recovery_rows_differ_only_in_their_world():
+    for row in ("ecot", "naive", "baseline"):
+        clean, recovery = load("closed_loop_recipe", row), load("closed_loop_recipe", row + "_recovery")
+        assert (clean.data.root, clean.data.synthetic_action_noise) == ("data/recipe_world", 0.0)
+        assert (recovery.data.root, recovery.data.synthetic_action_noise) == ("data/recipe_world_recovery", 0.25)
+        assert recovery.data.mixture == "synthetic_bridge_ecot_noisy"  # Bridge-ECoT + bridge_noisy
+        assert recovery.tokenizer.startswith("data/recipe_world_recovery/")
+        # everything but the world and its paths is the clean row's
+        for c in (clean, recovery):
+            for key in ("root", "synthetic_action_noise", "mixture", "reasoning_json"):
+                c.data[key] = None
+            c.tokenizer = c.name = None
+        assert recovery.to_dict() == clean.to_dict()
