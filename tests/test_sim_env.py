@@ -158,6 +158,32 @@ def test_expert_succeeds_in_every_suite(suite):
         assert episode.success and episode.phases[-1] == "done", (suite, seed, task.instruction)
 
 
+def test_expert_succeeds_through_the_policy_action_path():
+    """What a policy that answers the expert's tokens exactly would do: each expert action is
+    normalised with the shipped base's Bridge statistics, binned into its 256 action tokens,
+    decoded to bin centres and un-normalised, as `ECoTPolicy` does, then executed. Nothing the
+    expert needs is lost on that path (the quantised steps sit on bin centres up to 1/255)."""
+    import json
+    import pathlib
+
+    from ecot_jax.data.normalization import normalize_actions, unnormalize_actions
+    from ecot_jax.sim.expert import expert_action
+    from ecot_jax.text.actions import ActionTokenizer
+
+    config = pathlib.Path(__file__).resolve().parents[1] / "data" / "base_mini" / "config.json"
+    stats = json.loads(config.read_text())["norm_stats"]["bridge_orig"]
+    tokens = ActionTokenizer(base_vocab_size=1024)
+    env = TabletopEnv(render=False)
+    for suite in ("in_distribution", "spatial"):
+        for seed, task in make_suite(suite, episodes=20):
+            env.reset(seed, task)
+            done = False
+            while not done:
+                ids = tokens.encode(normalize_actions(expert_action(env)[None], stats))
+                _, _, done, info = env.step(unnormalize_actions(tokens.decode(ids), stats)[0])
+            assert info["reason"] == "success", (suite, seed, info["reason"])
+
+
 def test_expert_succeeds_under_action_noise(load_tool):
     """The 0.25 x step point of the noise curve (docs/results.md, `tools/expert_noise_curve.py`):
     the env executes the expert's action plus Gaussian noise and the expert re-plans each step."""
