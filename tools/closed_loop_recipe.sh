@@ -6,7 +6,8 @@
 #
 # Arguments: the rows (ROW or ROW_recovery, all on the same world), the suites, the view(s) and the
 # episodes per cell. Each row trains into runs/recipe_ROW (a rerun resumes it) and is evaluated into
-# runs/recipe_ROW/closed_loop_SUITES_VIEW; logs go to runs/recipe_ROW/*.log.
+# runs/recipe_ROW/closed_loop_SUITES_VIEW, then offline on 4 held-out episodes into runs/recipe_ROW/eval
+# (chain parse failures, per-tag accuracy, image reliance); logs go to runs/recipe_ROW/*.log.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 rows=(${1:?rows, e.g. "ecot_recovery baseline_recovery"})
@@ -40,4 +41,11 @@ for row in "${rows[@]}"; do
   python eval.py --closed_loop --checkpoint="runs/recipe_$row" --suites="$suites" --view="$view" \
     --episodes="$episodes" --batch="$episodes" --gif_episodes=2 --out="$out" > "$out.log" 2>&1
   echo "$row: $out/"
+done
+world=$(python -c "import importlib.util as u, sys; s = u.spec_from_file_location('r', 'configs/closed_loop_recipe.py'); \
+m = u.module_from_spec(s); s.loader.exec_module(m); print(m.get_config(sys.argv[1]).data.root)" "${rows[0]}")
+for row in "${rows[@]}"; do
+  python eval.py --checkpoint="runs/recipe_$row" --data_root="$world" --episodes=4 --gif_episodes=2 \
+    --out="runs/recipe_$row/eval" > "runs/recipe_$row/eval.log" 2>&1
+  echo "$row: runs/recipe_$row/eval/"
 done
