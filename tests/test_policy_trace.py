@@ -1,7 +1,9 @@
 """tools/policy_trace.py: the step-by-step trace of a policy beside the expert, on the policy's own
-states: the expert itself agrees with itself and succeeds; a policy that stops is shown stalled."""
+states: the expert itself agrees with itself and succeeds; a policy that stops is shown stalled; a
+world's recorded training episode can be traced instead of a suite's."""
 
 import numpy as np
+import pytest
 
 from ecot_jax.client.protocols import PolicyAct
 from ecot_jax.sim.env import TabletopEnv
@@ -50,3 +52,20 @@ def test_a_policy_that_stops_is_shown_stalled_until_the_time_limit(load_tool):
     assert f"policy did not move on {env.max_steps - 2}" in line and "ended: timeout" in line
     table = trace.format_rows(rows[:3])
     assert table.splitlines()[0].split()[:3] == ["step", "phase", "x"] and len(table.splitlines()) == 4
+
+
+def test_a_recorded_training_episode_is_traced_from_its_recorded_start(load_tool, small_synthetic_world):
+    trace = load_tool("policy_trace")
+    specs = load_tool("replay_check").training_episode_specs(small_synthetic_world, 2)
+    env, title = trace.episode_env("in_distribution", "train", 0, training_episode=1, data_root=small_synthetic_world)
+    assert env.task == specs[1].task and title.startswith(f"training episode 1 of {small_synthetic_world} / train:")
+    rows = trace.trace_rows(ExpertBatchPolicy([env]), env, expert_for, env.max_steps)
+    assert rows[-1]["end"] == "success"
+    suite_env, suite_title = trace.episode_env("in_distribution", "train", 3)
+    assert suite_title.startswith("in_distribution / train / seed 3:") and suite_env.task == suite_task("in_distribution", 3)
+
+
+def test_training_episode_without_its_world_is_refused(load_tool, capsys):
+    with pytest.raises(SystemExit):
+        load_tool("policy_trace").main(["--checkpoint", "unused", "--training_episode", "0"])
+    assert "--training_episode and --data_root go together" in capsys.readouterr().err

@@ -2,6 +2,7 @@
 step, on the states the policy itself visits.
 
     python tools/policy_trace.py --checkpoint runs/base_mini --seed 0 [--suite in_distribution] [--view train]
+    python tools/policy_trace.py --checkpoint runs/base_mini --training_episode 0 --data_root data/base_world
 
 Each row is one step: the expert's phase at the state, the gripper's position and opening, the
 policy's translation, yaw and gripper command, and the expert's for the same state; a closing line
@@ -78,6 +79,29 @@ def format_rows(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def episode_env(suite: str, view: str, seed: int, training_episode: int | None = None, data_root: str | None = None):
+    """The env reset to the episode to trace, and a line naming it.
+
+    By default the suite's episode `seed` at `view`; with `training_episode=K` the world's K-th
+    recorded bridge_orig training episode (`tools/replay_check.py`), from the seed and task it was
+    recorded with, e.g. `episode_env(..., training_episode=0, data_root="data/base_world")`.
+    """
+    from ecot_jax.sim.env import TabletopEnv
+    from ecot_jax.sim.tasks import suite_task
+
+    if training_episode is None:
+        env = TabletopEnv(view)
+        env.reset(seed, suite_task(suite, seed))
+        return env, f"{suite} / {view} / seed {seed}: {env.task.instruction}"
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from replay_check import training_episode_specs
+
+    spec = training_episode_specs(data_root, training_episode + 1)[training_episode]
+    env = TabletopEnv(spec.view)
+    env.reset(spec.seed, spec.task)
+    return env, f"training episode {training_episode} of {data_root} / {spec.view}: {env.task.instruction}"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True, help="a training run's --workdir or a checkpoint directory")
@@ -86,21 +110,25 @@ def main(argv=None) -> int:
     parser.add_argument("--suite", default="in_distribution")
     parser.add_argument("--view", default="train", choices=("train", "ood"))
     parser.add_argument("--max_steps", type=int, default=None, help="default: the env's time limit")
+    parser.add_argument("--training_episode", type=int, default=None,
+                        help="trace the world's recorded training episode K instead (tools/replay_check.py; "
+                             "needs --data_root)")
+    parser.add_argument("--data_root", default=None, help="the synthetic world of --training_episode")
     parser.add_argument("--json", action="store_true", help="print the rows as JSON lines")
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args(argv)
 
     from ecot_jax.eval.closed_loop.evaluate import ClosedLoopSettings, checkpoint_policy
-    from ecot_jax.sim.env import TabletopEnv
     from ecot_jax.sim.expert import expert_for
-    from ecot_jax.sim.tasks import SUITES, suite_task
+    from ecot_jax.sim.tasks import SUITES
 
     if args.suite not in SUITES:
         parser.error(f"--suite {args.suite!r} is not one of {list(SUITES)}")
+    if (args.training_episode is None) != (args.data_root is None):
+        parser.error("--training_episode and --data_root go together")
+    env, title = episode_env(args.suite, args.view, args.seed, args.training_episode, args.data_root)
     policy, _ = checkpoint_policy(args.checkpoint, ClosedLoopSettings(checkpoint=args.checkpoint, step=args.step))
-    env = TabletopEnv(args.view)
-    env.reset(args.seed, suite_task(args.suite, args.seed))
-    print(f"{args.suite} / {args.view} / seed {args.seed}: {env.task.instruction}")
+    print(title)
     rows = trace_rows(policy, env, expert_for, args.max_steps or env.max_steps)
     if args.json:
         for row in rows:
