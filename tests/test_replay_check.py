@@ -55,3 +55,65 @@ def test_more_episodes_than_the_train_split_is_an_error(load_tool, small_synthet
     tool = load_tool("replay_check")
     with pytest.raises(ValueError, match=r"has 3 bridge_orig training episodes; choose 1\.\.3"):
         tool.training_episode_specs(small_synthetic_world, 4)
+
+
+class _AnswersWith:
+    """A `BatchPolicy` that answers env i's frame with `answer(envs[i])` (it reads the state, as
+    the scripted expert does, instead of the image)."""
+
+    def __init__(self, envs, answer):
+        self.envs, self.answer = envs, answer
+
+    def reset(self, slots):
+        pass
+
+    def act(self, slots, observations):
+        from ecot_jax.client.protocols import PolicyAct
+
+        return [PolicyAct(action=self.answer(self.envs[slot]), chain_text="", action_valid=True) for slot in slots]
+
+
+def _base_stats():
+    import pathlib
+
+    config = pathlib.Path(__file__).resolve().parents[1] / "data" / "base_mini" / "config.json"
+    return json.loads(config.read_text())["norm_stats"]["bridge_orig"]
+
+
+def test_on_path_agreement_scores_the_expert_whole_and_a_still_policy_by_its_zero_labels(load_tool, small_synthetic_world):
+    from ecot_jax.sim.expert import expert_action, record_episode
+
+    tool = load_tool("replay_check")
+    specs = tool.training_episode_specs(small_synthetic_world, 2)
+    stats = _base_stats()
+
+    def agreement(answer):
+        envs = tool.recorded_envs(specs)
+        return tool.on_path_agreement(_AnswersWith(envs, answer), envs, stats, "bounds_q99")
+
+    # every recorded frame is scored: the labels of the training episodes, the last ("done") included
+    labels = np.concatenate([record_episode(TabletopEnv(render=False), s.seed, s.task).actions for s in specs])
+    expert = agreement(expert_action)
+    assert expert["frames"] == len(labels) and expert["whole_action"] == 1.0 and expert["invalid"] == 0
+
+    still = agreement(lambda env: np.array([0, 0, 0, 0, 0, 0, 1.0], np.float32))
+    bins = tool.label_bins(labels, stats, "bounds_q99")
+    zero = tool.label_bins(np.array([0, 0, 0, 0, 0, 0, 1.0]), stats, "bounds_q99")
+    assert still["whole_action"] == round(float((bins == zero).all(axis=1).mean()), 4) < 0.3
+    assert still["per_axis"]["x"] == round(float((bins[:, 0] == zero[0]).mean()), 4) < 1.0
+
+    broken = agreement(lambda env: np.full(7, np.nan, np.float32))
+    assert broken["invalid"] == broken["frames"] == len(labels) and broken["whole_action"] == 0.0
+
+
+def test_a_checkpoint_run_reports_its_agreement_on_the_recorded_states(load_tool, small_synthetic_world,
+                                                                       random_checkpoint_dir, tmp_path, capsys):
+    tool = load_tool("replay_check")
+    out = tmp_path / "out"
+    assert tool.main(["--checkpoint", str(random_checkpoint_dir), "--data_root", small_synthetic_world,
+                      "--episodes", "1", "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    on_path = json.loads((out / "on_path.json").read_text())
+    assert summary["on_path"] == on_path and summary["episodes"] == 1
+    assert on_path["frames"] > 20 and set(on_path["per_axis"]) == set(tool.AXES)
+    assert 0.0 <= on_path["whole_action"] <= min(on_path["per_axis"].values())

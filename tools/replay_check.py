@@ -6,13 +6,16 @@ deterministic and its frames are the recorded frames, `tests/test_sim_env.py`) a
 It separates the two ways a trained policy fails in the closed loop: where it succeeds here and
 fails on new scenes (`eval.py --closed_loop`), it has learned its data and does not generalise;
 where it fails here too, with a low training loss, something between training and acting differs.
+Beside the closed loop it measures how much of its training data the policy answers exactly: on
+every recorded state (the env driven by the expert's own actions, so the frames are the training
+frames), the policy's greedy action against the label, bin for bin (`on_path_agreement`).
 
     python tools/replay_check.py --checkpoint runs/replay --data_root data/replay_world --episodes 8 \\
         --out runs/replay/replay_check
     python tools/replay_check.py ... --json      # the closed-loop report as JSON
 
 Writes what `eval.py --closed_loop` writes (closed_loop.json, GIFs, index.html) into --out, with
-one suite, `training_episodes`.
+one suite, `training_episodes`, and on_path.json (the agreement).
 """
 
 from __future__ import annotations
@@ -22,7 +25,10 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 SUITE = "training_episodes"
+AXES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 
 
 def training_episode_specs(data_root: str, episodes: int) -> list:
@@ -60,6 +66,67 @@ def recorded_world(specs: list):
     return World(tabletop.name, (SUITE,), world_specs, tabletop.make_env, tabletop.make_expert)
 
 
+def label_bins(actions: np.ndarray, stats: dict, normalization: str) -> np.ndarray:
+    """f[..., 7] actions in world units -> int[..., 7] the action bins a policy writes for them
+    (normalised with the checkpoint's statistics and binned as `ActionTokenizer` bins)."""
+    from ecot_jax.data.normalization import normalize_actions
+    from ecot_jax.text.actions import ActionTokenizer
+
+    tokens = ActionTokenizer(base_vocab_size=1024)
+    return tokens.encode(normalize_actions(np.asarray(actions), stats, normalization=normalization)) - tokens.first_id
+
+
+def recorded_envs(specs: list) -> list:
+    """One env per spec, reset to its recorded start, that runs as the recording did: to the
+    expert's "done" frame, past the moment of success (`record_episode`)."""
+    from ecot_jax.sim.env import TabletopEnv
+    from ecot_jax.sim.expert import MAX_EPISODE_STEPS
+
+    envs = []
+    for spec in specs:
+        env = TabletopEnv(spec.view, max_steps=MAX_EPISODE_STEPS, end_on_success=False)
+        env.reset(spec.seed, spec.task)
+        envs.append(env)
+    return envs
+
+
+def on_path_agreement(policy, envs: list, stats: dict, normalization: str) -> dict:
+    """How often the policy's action is the label's, bin for bin, on the recorded training states.
+
+    Each env of `envs` (`recorded_envs`) runs its episode with the expert acting, so each state and
+    frame is the one the episode was recorded with, to the expert's "done" frame, while `policy`
+    (a `BatchPolicy`, all episodes in one batch) answers each frame. Returns the frames, the
+    fraction answered whole (all 7 bins) and per axis, and the invalid answers (no action: wrong
+    on every axis), e.g.
+    `{"frames": 1104, "whole_action": 0.41, "per_axis": {"x": 0.93, ..., "gripper": 0.99}, "invalid": 0}`.
+    """
+    from ecot_jax.sim.expert import expert_for
+
+    observations = [env.observation() for env in envs]
+    slots = list(range(len(envs)))
+    policy.reset(slots)
+    right, invalid = [], 0
+    while slots:
+        acts = policy.act(slots, [observations[i] for i in slots])
+        running = []
+        for i, act in zip(slots, acts):
+            label, phase = expert_for(envs[i]).act(envs[i].state)
+            action = None if act.action is None or not act.action_valid else np.asarray(act.action, np.float64)
+            if action is None or action.shape != (7,) or not np.isfinite(action).all():
+                invalid += 1
+                right.append(np.zeros(7, bool))
+            else:
+                right.append(label_bins(action, stats, normalization) == label_bins(label, stats, normalization))
+            if phase != "done":
+                observations[i], _, done, _ = envs[i].step(label)
+                if not done:
+                    running.append(i)
+        slots = running
+    right = np.stack(right)
+    return {"frames": len(right), "whole_action": round(float(right.all(axis=1).mean()), 4),
+            "per_axis": {axis: round(float(v), 4) for axis, v in zip(AXES, right.mean(axis=0))}, "invalid": invalid}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True, help="a training run's --workdir, or 'expert'")
@@ -71,7 +138,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
 
-    from ecot_jax.eval.closed_loop.evaluate import ClosedLoopSettings, run_closed_loop_eval
+    from ecot_jax.eval.closed_loop.evaluate import ClosedLoopSettings, checkpoint_policy, run_closed_loop_eval
 
     specs = training_episode_specs(args.data_root, args.episodes)
     expert = args.checkpoint == "expert"
@@ -81,8 +148,21 @@ def main(argv=None) -> int:
     if any(spec.view != "train" for spec in specs):
         raise ValueError(f"{args.data_root}: bridge_orig episodes recorded at a view other than 'train'")
     report = run_closed_loop_eval(settings, world=recorded_world(specs))
+    summary = dict(report["suites"][SUITE]["train"])
+    if not expert:
+        batch_policy, _ = checkpoint_policy(args.checkpoint, settings)
+        inner = batch_policy.policy
+        summary["on_path"] = on_path_agreement(batch_policy, recorded_envs(specs), inner.action_stats,
+                                                inner.normalization)
+        Path(args.out, "on_path.json").write_text(json.dumps(summary["on_path"], indent=1) + "\n")
+        if not args.json:
+            agreement = summary["on_path"]
+            print(f"on the recorded states ({agreement['frames']} frames): whole action right "
+                  f"{agreement['whole_action']:.3f}; per axis "
+                  + ", ".join(f"{axis} {v:.3f}" for axis, v in agreement["per_axis"].items())
+                  + f"; invalid {agreement['invalid']}")
     if args.json:
-        print(json.dumps(report["suites"][SUITE]["train"]))
+        print(json.dumps(summary))
     return 0
 
 
