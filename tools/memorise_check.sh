@@ -20,7 +20,7 @@ run=${4:-runs/memorise_${episodes}_${steps}}
 mkdir -p "$run"
 python train.py --config=configs/openvla_bridge.py:tiny --workdir="$run" --config.model.size=mini \
   --config.data.root="$world" --config.data.synthetic_episodes="$episodes" --config.tokenizer="$world/tokenizer" \
-  --config.data.reasoning_json= --config.num_steps="$steps" --config.data.global_batch_size="$batch" \
+  --config.data.reasoning_json="$world/embodied_features_bridge.json" --config.num_steps="$steps" --config.data.global_batch_size="$batch" \
   --config.checkpoint.every=500 > "$run/train.log" 2>&1
 train=$(python -c "import sys; from ecot_jax.synthetic import read_manifest; \
 print(read_manifest(sys.argv[1])['datasets']['bridge_orig']['splits']['train'])" "$world")
