@@ -37,6 +37,8 @@ def test_specs_are_the_recorded_training_episodes(load_tool, small_synthetic_wor
         # the stored frame is the env's frame after JPEG (quality 95): a few grey levels apart
         stored = first["observation"]["image_0"].astype(float)
         assert np.abs(observation.image_0.astype(float) - stored).mean() < 2.0
+        # ... and through the dataset's own image feature it is the stored frame, pixel for pixel
+        assert np.array_equal(tool.StoredFrames(None).stored(observation.image_0), stored)
     # another episode's frame is far from it: the comparison above can fail
     other = env.reset(specs[1].seed, specs[1].task).image_0.astype(float)
     assert np.abs(other - recorded[bridge_file_key(0)]["observation"]["image_0"].astype(float)).mean() > 2.0
@@ -111,9 +113,11 @@ def test_a_checkpoint_run_reports_its_agreement_on_the_recorded_states(load_tool
     tool = load_tool("replay_check")
     out = tmp_path / "out"
     assert tool.main(["--checkpoint", str(random_checkpoint_dir), "--data_root", small_synthetic_world,
-                      "--episodes", "1", "--out", str(out), "--json"]) == 0
+                      "--episodes", "1", "--out", str(out), "--stored_frames", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     on_path = json.loads((out / "on_path.json").read_text())
     assert summary["on_path"] == on_path and summary["episodes"] == 1
+    stored = json.loads((out / "on_path_stored_frames.json").read_text())
+    assert summary["on_path_stored_frames"] == stored and stored["frames"] == on_path["frames"]
     assert on_path["frames"] > 20 and set(on_path["per_axis"]) == set(tool.AXES)
     assert 0.0 <= on_path["whole_action"] <= min(on_path["per_axis"].values())

@@ -9,7 +9,7 @@
 #
 # Arguments: EPISODES (Bridge episodes of the world data/memorise_world_EPISODES), STEPS, BATCH and
 # optionally the run directory (default runs/memorise_EPISODES_STEPS; a rerun resumes it). Logs go
-# to RUN/train.log and RUN/replay_check.log; the result is RUN/replay_check/{closed_loop,on_path}.json.
+# to RUN/train.log and RUN/replay_check.log; the result is RUN/replay_check/{closed_loop,on_path,on_path_stored_frames}.json.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 episodes=${1:?Bridge episodes of the world, e.g. 3}
@@ -25,5 +25,5 @@ python train.py --config=configs/openvla_bridge.py:tiny --workdir="$run" --confi
 train=$(python -c "import sys; from ecot_jax.synthetic import read_manifest; \
 print(read_manifest(sys.argv[1])['datasets']['bridge_orig']['splits']['train'])" "$world")
 python tools/replay_check.py --checkpoint="$run" --data_root="$world" --episodes="$train" --batch="$train" \
-  --out="$run/replay_check" > "$run/replay_check.log" 2>&1
+  --out="$run/replay_check" --stored_frames > "$run/replay_check.log" 2>&1
 tail -n 3 "$run/replay_check.log"

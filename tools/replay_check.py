@@ -15,12 +15,14 @@ frames), the policy's greedy action against the label, bin for bin (`on_path_agr
     python tools/replay_check.py ... --json      # the closed-loop report as JSON
 
 Writes what `eval.py --closed_loop` writes (closed_loop.json, GIFs, index.html) into --out, with
-one suite, `training_episodes`, and on_path.json (the agreement).
+one suite, `training_episodes`, and on_path.json (the agreement; with `--stored_frames` also
+on_path_stored_frames.json).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -90,6 +92,30 @@ def recorded_envs(specs: list) -> list:
     return envs
 
 
+class StoredFrames:
+    """A `BatchPolicy` wrapper that shows `policy` each live frame as the world's TFDS files store
+    it: JPEG-encoded by the dataset's own image feature and decoded again, as training read it."""
+
+    def __init__(self, policy):
+        self.policy, self._feature = policy, None
+
+    def reset(self, slots):
+        self.policy.reset(slots)
+
+    def act(self, slots, observations):
+        return self.policy.act(slots, [dataclasses.replace(o, image_0=self.stored(o.image_0)) for o in observations])
+
+    def stored(self, image: np.ndarray) -> np.ndarray:
+        import tensorflow as tf
+
+        from ecot_jax.synthetic.schemas import image_feature
+
+        if self._feature is None:
+            self._feature = image_feature(image.shape[:2])
+        encoded = self._feature.encode_example(image)
+        return tf.io.decode_image(encoded, channels=3, expand_animations=False).numpy()
+
+
 def on_path_agreement(policy, envs: list, stats: dict, normalization: str) -> dict:
     """How often the policy's action is the label's, bin for bin, on the recorded training states.
 
@@ -135,6 +161,9 @@ def main(argv=None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--step", type=int, default=None)
+    parser.add_argument("--stored_frames", action="store_true",
+                        help="also measure the agreement with each live frame JPEG round-tripped as the world "
+                             "stores it (on_path_stored_frames)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
 
@@ -152,15 +181,18 @@ def main(argv=None) -> int:
     if not expert:
         batch_policy, _ = checkpoint_policy(args.checkpoint, settings)
         inner = batch_policy.policy
-        summary["on_path"] = on_path_agreement(batch_policy, recorded_envs(specs), inner.action_stats,
-                                                inner.normalization)
-        Path(args.out, "on_path.json").write_text(json.dumps(summary["on_path"], indent=1) + "\n")
-        if not args.json:
-            agreement = summary["on_path"]
-            print(f"on the recorded states ({agreement['frames']} frames): whole action right "
-                  f"{agreement['whole_action']:.3f}; per axis "
-                  + ", ".join(f"{axis} {v:.3f}" for axis, v in agreement["per_axis"].items())
-                  + f"; invalid {agreement['invalid']}")
+        measures = {"on_path": batch_policy}
+        if args.stored_frames:
+            measures["on_path_stored_frames"] = StoredFrames(batch_policy)
+        for name, policy in measures.items():
+            summary[name] = on_path_agreement(policy, recorded_envs(specs), inner.action_stats, inner.normalization)
+            Path(args.out, f"{name}.json").write_text(json.dumps(summary[name], indent=1) + "\n")
+            if not args.json:
+                agreement = summary[name]
+                print(f"{name}: on the recorded states ({agreement['frames']} frames) whole action right "
+                      f"{agreement['whole_action']:.3f}; per axis "
+                      + ", ".join(f"{axis} {v:.3f}" for axis, v in agreement["per_axis"].items())
+                      + f"; invalid {agreement['invalid']}")
     if args.json:
         print(json.dumps(summary))
     return 0

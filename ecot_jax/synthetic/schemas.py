@@ -44,7 +44,9 @@ def pseudo_language_embedding(text: str) -> np.ndarray:
     return (vec / np.linalg.norm(vec)).astype(np.float32)
 
 
-def _image(size, doc=""):
+def image_feature(size, doc=""):
+    """The TFDS feature every camera frame of the synthetic datasets is stored with: JPEG (TFDS's
+    default quality), so training reads each frame back through a JPEG round trip."""
     return F.Image(shape=(*size, 3), dtype=np.uint8, encoding_format="jpeg", doc=doc)
 
 
@@ -58,7 +60,7 @@ def _rlds_flags():
 
 
 def bridge_features() -> F.FeaturesDict:
-    observation = {f"image_{i}": _image(BRIDGE_IMAGE, doc) for i, doc in enumerate(
+    observation = {f"image_{i}": image_feature(BRIDGE_IMAGE, doc) for i, doc in enumerate(
         ["Main camera RGB observation (fixed position).", "Side camera RGB observation.",
          "Unused camera slot (zeros).", "Unused wrist camera slot (zeros)."])}
     observation["state"] = _vec(7, "Robot end effector state, [3x XYZ, 3x roll-pitch-yaw, 1x gripper]")
@@ -100,7 +102,7 @@ def fractal_features() -> F.FeaturesDict:
     observation = {
         "base_pose_tool_reached": _vec(7, "end-effector base-relative position+quaternion pose"),
         "gripper_closed": _vec(1), "gripper_closedness_commanded": _vec(1),
-        "height_to_bottom": _vec(1), "image": _image(FRACTAL_IMAGE),
+        "height_to_bottom": _vec(1), "image": image_feature(FRACTAL_IMAGE),
         "natural_language_embedding": _vec(512), "natural_language_instruction": F.Text(),
         "orientation_box": F.Tensor(shape=(2, 3), dtype=np.float32), "orientation_start": _vec(4),
         "robot_orientation_positions_box": F.Tensor(shape=(3, 3), dtype=np.float32),
@@ -188,7 +190,7 @@ def taco_features() -> F.FeaturesDict:
         "depth_gripper": F.Tensor(shape=TACO_GRIPPER, dtype=np.float32, encoding=F.Encoding.ZLIB),
         "depth_static": F.Tensor(shape=TACO_STATIC, dtype=np.float32, encoding=F.Encoding.ZLIB),
         "natural_language_embedding": _vec(512), "natural_language_instruction": F.Text(),
-        "rgb_gripper": _image(TACO_GRIPPER), "rgb_static": _image(TACO_STATIC),
+        "rgb_gripper": image_feature(TACO_GRIPPER), "rgb_static": image_feature(TACO_STATIC),
         "robot_obs": _vec(15, "EE position (3), EE orientation in euler angles (3), gripper width "
                               "(1), joint positions (7), gripper action (1)"),
         "structured_language_instruction": F.Text()}
