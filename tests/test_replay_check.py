@@ -95,12 +95,21 @@ def test_on_path_agreement_scores_the_expert_whole_and_a_still_policy_by_its_zer
 
     # every recorded frame is scored: the labels of the training episodes, the last ("done") included
     labels = np.concatenate([record_episode(TabletopEnv(render=False), s.seed, s.task).actions for s in specs])
-    expert = agreement(expert_action)
+    def decoded(action):
+        """The expert's action as a policy that writes its tokens exactly returns it (bin centres,
+        un-normalised: the open gripper's 1.0 comes back as 0.996)."""
+        from ecot_jax.data.normalization import normalize_actions, unnormalize_actions
+        from ecot_jax.text.actions import ActionTokenizer
+
+        tokens = ActionTokenizer(base_vocab_size=1024)
+        return unnormalize_actions(tokens.decode(tokens.encode(normalize_actions(action[None], stats))), stats)[0]
+
+    expert = agreement(lambda env: decoded(expert_action(env)))
     assert expert["frames"] == len(labels) and expert["whole_action"] == 1.0 and expert["invalid"] == 0
 
     still = agreement(lambda env: np.array([0, 0, 0, 0, 0, 0, 1.0], np.float32))
-    bins = tool.label_bins(labels, stats, "bounds_q99")
-    zero = tool.label_bins(np.array([0, 0, 0, 0, 0, 0, 1.0]), stats, "bounds_q99")
+    bins = tool.action_bins(labels, stats, "bounds_q99")
+    zero = tool.action_bins(np.array([0, 0, 0, 0, 0, 0, 1.0]), stats, "bounds_q99")
     assert still["whole_action"] == round(float((bins == zero).all(axis=1).mean()), 4) < 0.3
     assert still["per_axis"]["x"] == round(float((bins[:, 0] == zero[0]).mean()), 4) < 1.0
 
@@ -121,3 +130,10 @@ def test_a_checkpoint_run_reports_its_agreement_on_the_recorded_states(load_tool
     assert summary["on_path_stored_frames"] == stored and stored["frames"] == on_path["frames"]
     assert on_path["frames"] > 20 and set(on_path["per_axis"]) == set(tool.AXES)
     assert 0.0 <= on_path["whole_action"] <= min(on_path["per_axis"].values())
+
+
+def test_the_tool_examples_pass(load_tool):
+    import doctest
+
+    result = doctest.testmod(load_tool("replay_check"))
+    assert result.attempted >= 2 and result.failed == 0

@@ -68,28 +68,24 @@ def recorded_world(specs: list):
     return World(tabletop.name, (SUITE,), world_specs, tabletop.make_env, tabletop.make_expert)
 
 
-def label_bins(actions: np.ndarray, stats: dict, normalization: str) -> np.ndarray:
-    """f[..., 7] actions in world units -> int[..., 7] the action bins a policy writes for them
-    (normalised with the checkpoint's statistics and binned as `ActionTokenizer` bins)."""
+def action_bins(actions: np.ndarray, stats: dict, normalization: str) -> np.ndarray:
+    """f[..., 7] actions in world units -> f32[..., 7] the normalised bin centre each dimension
+    decodes to, as a policy's action token does (normalised with the checkpoint's statistics, then
+    through `ActionTokenizer`). Centres, not token ids: OpenVLA's top token and the one below it
+    decode to the same centre, so a label of exactly 1.0 (the open gripper) and the policy's
+    0.996 for it are the same action:
+
+    >>> stats = {"q01": [-1.0] * 7, "q99": [1.0] * 7, "min": [-1.0] * 7, "max": [1.0] * 7,
+    ...          "mask": [True] * 6 + [False]}
+    >>> bool(action_bins(np.array([0, 0, 0, 0, 0, 0, 1.0]), stats, "bounds_q99")[6]
+    ...      == action_bins(np.array([0, 0, 0, 0, 0, 0, 0.996]), stats, "bounds_q99")[6])
+    True
+    """
     from ecot_jax.data.normalization import normalize_actions
     from ecot_jax.text.actions import ActionTokenizer
 
     tokens = ActionTokenizer(base_vocab_size=1024)
-    return tokens.encode(normalize_actions(np.asarray(actions), stats, normalization=normalization)) - tokens.first_id
-
-
-def recorded_envs(specs: list) -> list:
-    """One env per spec, reset to its recorded start, that runs as the recording did: to the
-    expert's "done" frame, past the moment of success (`record_episode`)."""
-    from ecot_jax.sim.env import TabletopEnv
-    from ecot_jax.sim.expert import MAX_EPISODE_STEPS
-
-    envs = []
-    for spec in specs:
-        env = TabletopEnv(spec.view, max_steps=MAX_EPISODE_STEPS, end_on_success=False)
-        env.reset(spec.seed, spec.task)
-        envs.append(env)
-    return envs
+    return tokens.decode(tokens.encode(normalize_actions(np.asarray(actions), stats, normalization=normalization)))
 
 
 class StoredFrames:
@@ -114,6 +110,20 @@ class StoredFrames:
             self._feature = image_feature(image.shape[:2])
         encoded = self._feature.encode_example(image)
         return tf.io.decode_image(encoded, channels=3, expand_animations=False).numpy()
+
+
+def recorded_envs(specs: list) -> list:
+    """One env per spec, reset to its recorded start, that runs as the recording did: to the
+    expert's "done" frame, past the moment of success (`record_episode`)."""
+    from ecot_jax.sim.env import TabletopEnv
+    from ecot_jax.sim.expert import MAX_EPISODE_STEPS
+
+    envs = []
+    for spec in specs:
+        env = TabletopEnv(spec.view, max_steps=MAX_EPISODE_STEPS, end_on_success=False)
+        env.reset(spec.seed, spec.task)
+        envs.append(env)
+    return envs
 
 
 def on_path_agreement(policy, envs: list, stats: dict, normalization: str) -> dict:
@@ -142,7 +152,7 @@ def on_path_agreement(policy, envs: list, stats: dict, normalization: str) -> di
                 invalid += 1
                 right.append(np.zeros(7, bool))
             else:
-                right.append(label_bins(action, stats, normalization) == label_bins(label, stats, normalization))
+                right.append(action_bins(action, stats, normalization) == action_bins(label, stats, normalization))
             if phase != "done":
                 observations[i], _, done, _ = envs[i].step(label)
                 if not done:
