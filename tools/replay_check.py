@@ -29,6 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
+# This checkout's package first (a worktree at another commit must not act with the installed one).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 SUITE = "training_episodes"
 AXES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 
