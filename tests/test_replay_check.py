@@ -93,8 +93,8 @@ def test_on_path_agreement_scores_the_expert_whole_and_a_still_policy_by_its_zer
         envs = tool.recorded_envs(specs)
         return tool.on_path_agreement(_AnswersWith(envs, answer), envs, stats, "bounds_q99")
 
-    # every recorded frame is scored: the labels of the training episodes, the last ("done") included
-    labels = np.concatenate([record_episode(TabletopEnv(render=False), s.seed, s.task).actions for s in specs])
+    # the frames training reads are scored: each recorded episode but its first ("wait") and last ("done") frame
+    labels = np.concatenate([record_episode(TabletopEnv(render=False), s.seed, s.task).actions[1:-1] for s in specs])
     def decoded(action):
         """The expert's action as a policy that writes its tokens exactly returns it (bin centres,
         un-normalised: the open gripper's 1.0 comes back as 0.996)."""
@@ -105,7 +105,8 @@ def test_on_path_agreement_scores_the_expert_whole_and_a_still_policy_by_its_zer
         return unnormalize_actions(tokens.decode(tokens.encode(normalize_actions(action[None], stats))), stats)[0]
 
     expert = agreement(lambda env: decoded(expert_action(env)))
-    assert expert["frames"] == len(labels) and expert["whole_action"] == 1.0 and expert["invalid"] == 0
+    assert expert["frames"] == len(labels) and expert["left_out"] == 2 * len(specs)
+    assert expert["whole_action"] == 1.0 and expert["invalid"] == 0
 
     still = agreement(lambda env: np.array([0, 0, 0, 0, 0, 0, 1.0], np.float32))
     bins = tool.action_bins(labels, stats, "bounds_q99")

@@ -1,7 +1,7 @@
 """Can a checkpoint act out the episodes it was trained on? The closed loop on a synthetic world's
 own recorded training episodes: each runs from the seed and task it was recorded with, so a policy
 that answers its training labels exactly replays the expert's trajectory step for step (the env is
-deterministic and its frames are the recorded frames, `tests/test_sim_env.py`) and succeeds.
+deterministic and its frames are the recorded frames, `tests/test_replay_check.py`) and succeeds.
 
 It separates the two ways a trained policy fails in the closed loop: where it succeeds here and
 fails on new scenes (`eval.py --closed_loop`), it has learned its data and does not generalise;
@@ -134,24 +134,29 @@ def on_path_agreement(policy, envs: list, stats: dict, normalization: str) -> di
 
     Each env of `envs` (`recorded_envs`) runs its episode with the expert acting, so each state and
     frame is the one the episode was recorded with, to the expert's "done" frame, while `policy`
-    (a `BatchPolicy`, all episodes in one batch) answers each frame. Returns the frames, the
-    fraction answered whole (all 7 bins) and per axis, and the invalid answers (no action: wrong
-    on every axis), e.g.
-    `{"frames": 1104, "whole_action": 0.41, "per_axis": {"x": 0.93, ..., "gripper": 0.99}, "invalid": 0}`.
+    (a `BatchPolicy`, all episodes in one batch) answers each frame. Scored are the frames training
+    reads: the Bridge transform drops each episode's first frame (its all-zero "wait" action, whose
+    frame is the next one's too) and relabelling from states drops the last (`data.oxe.transforms.
+    bridge_orig`), so those two are left out (`left_out`). Returns the scored frames, the fraction
+    answered whole (all 7 bins) and per axis, and the invalid answers (no action: wrong on every
+    axis), e.g. `{"frames": 65, "left_out": 4, "whole_action": 0.91, "per_axis": {"x": 0.95, ...,
+    "gripper": 1.0}, "invalid": 0}`.
     """
     from ecot_jax.sim.expert import expert_for
 
     observations = [env.observation() for env in envs]
     slots = list(range(len(envs)))
     policy.reset(slots)
-    right, invalid = [], 0
+    right, invalid, left_out = [], 0, 0
     while slots:
         acts = policy.act(slots, [observations[i] for i in slots])
         running = []
         for i, act in zip(slots, acts):
             label, phase = expert_for(envs[i]).act(envs[i].state)
             action = None if act.action is None or not act.action_valid else np.asarray(act.action, np.float64)
-            if action is None or action.shape != (7,) or not np.isfinite(action).all():
+            if envs[i].state.steps == 0 or phase == "done":
+                left_out += 1
+            elif action is None or action.shape != (7,) or not np.isfinite(action).all():
                 invalid += 1
                 right.append(np.zeros(7, bool))
             else:
@@ -162,7 +167,7 @@ def on_path_agreement(policy, envs: list, stats: dict, normalization: str) -> di
                     running.append(i)
         slots = running
     right = np.stack(right)
-    return {"frames": len(right), "whole_action": round(float(right.all(axis=1).mean()), 4),
+    return {"frames": len(right), "left_out": left_out, "whole_action": round(float(right.all(axis=1).mean()), 4),
             "per_axis": {axis: round(float(v), 4) for axis, v in zip(AXES, right.mean(axis=0))}, "invalid": invalid}
 
 
@@ -202,7 +207,7 @@ def main(argv=None) -> int:
             Path(args.out, f"{name}.json").write_text(json.dumps(summary[name], indent=1) + "\n")
             if not args.json:
                 agreement = summary[name]
-                print(f"{name}: on the recorded states ({agreement['frames']} frames) whole action right "
+                print(f"{name}: on the recorded states ({agreement['frames']} trained frames) whole action right "
                       f"{agreement['whole_action']:.3f}; per axis "
                       + ", ".join(f"{axis} {v:.3f}" for axis, v in agreement["per_axis"].items())
                       + f"; invalid {agreement['invalid']}")
