@@ -15,9 +15,10 @@ The first run generates the world (`data/recipe_world`: 720 Bridge episodes, ~5 
 the others reuse it. A row named `ROW_recovery` trains on a world with recovery data instead
 (`data/recipe_world_recovery`: the same 720 Bridge episodes plus as many `bridge_noisy` episodes
 recorded under action noise of 0.25 x the expert's step, each state labelled with the expert's
-clean action and chain; mixture `synthetic_bridge_ecot_noisy`), the same model, steps and optimiser. Each row is the `:tiny` variant of its paper config (`bridge_ecot.py`,
-`naive_cot.py`, `openvla_bridge.py`) with the overrides below; only the chain layout and the
-row length (what each layout needs) differ between the rows.
+clean action and chain; mixture `synthetic_bridge_ecot_noisy`), the same model, steps and
+optimiser. Each row is the `:tiny` variant of its paper config (`bridge_ecot.py`, `naive_cot.py`,
+`openvla_bridge.py`) with the overrides below; only the chain layout and the row length (what
+each layout needs) differ between the rows.
 """
 
 import importlib.util

@@ -95,6 +95,7 @@ def test_on_path_agreement_scores_the_expert_whole_and_a_still_policy_by_its_zer
 
     # the frames training reads are scored: each recorded episode but its first ("wait") and last ("done") frame
     labels = np.concatenate([record_episode(TabletopEnv(render=False), s.seed, s.task).actions[1:-1] for s in specs])
+
     def decoded(action):
         """The expert's action as a policy that writes its tokens exactly returns it (bin centres,
         un-normalised: the open gripper's 1.0 comes back as 0.996)."""
