@@ -2,14 +2,20 @@
 recorder that turns its episodes into the arrays the synthetic datasets are written from.
 
 Owns the robot's motion. `Expert.plan(state)` is a pure function of the world state (where the
-gripper, the target and the container are, how open the gripper is, what is held) and of the
-episode's free choices (heights and the carry's sideways arc, drawn from the seed): it names the
-phase the state is in and the pose that phase heads for. No history is kept, so the expert acts
-the same from any state, on its own path or off it (after noise, a slip, a drop, a pushed object,
-a failed grasp, or a policy's steps), and `act` re-plans at every step. The phases: wait (the first
-step), approach (above the target), descend, grasp, lift, carry (through a raised sideways
-midpoint, so an episode's gripper path is not planar and a camera fit on it is well posed),
-lower, release, retreat, done.
+gripper, the target and the container are, how open the gripper is, what is held): it names the
+phase the state is in and the pose that phase heads for. No history is kept and no choice is
+hidden, so the expert acts the same from any state, on its own path or off it (after noise, a
+slip, a drop, a pushed object, a failed grasp, or a policy's steps), `act` re-plans at every step,
+and the action at every step is a function of what the image shows and of the instruction. The
+phases: wait (the first step), approach (above the target), descend, grasp, lift, carry (through
+a raised midpoint to the left of the straight line from the target to the container, so an
+episode's gripper path is not planar and a camera fit on it is well posed), lower, release,
+retreat, done.
+
+Why no free choices: heights and an arc side drawn per episode would be invisible in the image,
+and a policy cannot learn a label it cannot see. Measured with `tools/label_ambiguity.py` on the
+expert that drew them (hover, carry and retreat heights and the arc's side and size, per seed):
+at 50% of the frames another seed's draws would have given a different action.
 
 A waypoint counts as reached within a tolerance, not exactly: `REACH_METRES` per axis (half a
 quantum, so on the expert's own path only a last sub-quantum correction is ever cut short: it rides
@@ -21,14 +27,15 @@ gripper reopens where it is) when it is not; an object is let go once it is over
 floor (`PLACE_METRES`), lowered to within `REACH_METRES` of its resting height.
 
 Motion is quantised per axis: each axis moves a full step (`STEP_METRES`, `STEP_RADIANS`) while
-its goal is further than that, then a whole number of quanta (`QUANTUM_METRES`, ...), then the
-residual below half a quantum. So each action dimension takes one of seven values (0, +-1, +-2,
-+-3 quanta) or a small residual, and the action at every step is a function of what the image
-shows and of the instruction. Why quantised: a policy decodes each action token by argmax over
-256 bins; with straight constant-speed segments every segment has its own continuous velocity,
-about half of all translation components are exactly 0, and an argmax over a blurred estimate of
-a continuous value lands on the one bin that has mass: 0 (measured: a from-scratch baseline
-then outputs zero motion whatever the image).
+its goal is further than that, then the nearest whole number of quanta (`QUANTUM_METRES`, ...),
+and not at all below half a quantum. So each action dimension takes one of seven values (0, +-1,
++-2, +-3 quanta). Why quantised: a policy decodes each action token by argmax over 256 bins; with
+straight constant-speed segments every segment has its own continuous velocity, about half of all
+translation components are exactly 0, and an argmax over a blurred estimate of a continuous value
+lands on the one bin that has mass: 0 (measured: a from-scratch baseline then outputs zero motion
+whatever the image). Why no sub-quantum residual: an exact residual lands in one of a hundred
+0.23 mm bins, which no policy reads off a 224 px image (30% of the frames carried one); the
+tolerances below are half a quantum, so the residual is never needed.
 
 Recorded conventions (Bridge's): `states[t] = [x, y, z, roll, pitch, yaw, opening]`;
 `actions[t] = [motion, command]` is the expert's clean action at `states[t]` with the absolute
@@ -61,7 +68,7 @@ import numpy as np
 from ecot_jax.client.protocols import Observation, PolicyAct
 from ecot_jax.sim.dynamics import (FINGER_DEPTH, GRASP_HEIGHT, MAX_STEP, MAX_TURN, SimState,
                                    container_floor)
-from ecot_jax.sim.env import TabletopEnv, start_pose
+from ecot_jax.sim.env import TabletopEnv
 from ecot_jax.sim.render import GripperPose
 from ecot_jax.sim.tasks import Task
 from ecot_jax.sim.world import Scene, TableObject
@@ -150,14 +157,14 @@ class Episode:
 
 def quantised_step(error: np.ndarray, step: float, quantum: float) -> np.ndarray:
     """The per-axis motion towards a goal `error` away: a full `step` while further than that,
-    then the nearest whole number of quanta, then (below half a quantum) the exact residual.
+    then the nearest whole number of quanta, at least one down to half a quantum, then none.
 
-    >>> quantised_step(np.array([0.1, -0.1, 0.024, 0.004, 0.0]), 0.03, 0.01).round(4).tolist()
-    [0.03, -0.03, 0.02, 0.004, 0.0]
+    >>> quantised_step(np.array([0.1, -0.1, 0.024, 0.005, 0.004, 0.0]), 0.03, 0.01).round(4).tolist()
+    [0.03, -0.03, 0.02, 0.01, 0.0, 0.0]
     """
     magnitude = np.abs(error)
-    quanta = np.round(magnitude / quantum) * quantum
-    motion = np.where(magnitude >= step, step, np.where(magnitude >= quantum / 2, quanta, magnitude))
+    quanta = np.maximum(np.round(magnitude / quantum), 1.0) * quantum
+    motion = np.where(magnitude >= step, step, np.where(magnitude >= quantum / 2, quanta, 0.0))
     return np.sign(error) * np.minimum(motion, step)
 
 
@@ -195,21 +202,24 @@ class Plan:
 
 
 class Expert:
-    """Acts for one episode of `task`; its free choices (heights, the carry's sideways arc, where
-    it retreats to) come from `seed`, so an episode is a function of (seed, task). Stateless:
-    `plan(state)` and `act(state)` depend on the state alone."""
+    """Acts for one episode of `task` (`seed`, the env's, is kept for the callers' bookkeeping: the
+    episode is a function of (seed, task) through the env's start pose and cameras). Stateless:
+    `plan(state)` and `act(state)` depend on the state alone, and nothing they depend on is hidden
+    from the camera (the module docstring)."""
+
+    HOVER = 0.07          # the approach's height above the grasp height (m)
+    CARRY_Z = 0.125       # the tool's height while carrying (m)
+    ARC_LIFT = 0.03       # the carry's midpoint is this much higher (m) ...
+    ARC_SIDE = 0.04       # ... and this far to the left of the straight line (m)
+    RETREAT_LIFT = 0.075  # the retreat's height above the resting height of what was placed (m)
 
     def __init__(self, task: Task, seed: int):
-        rng = np.random.default_rng([int(seed), 6])
         self.task = task
-        self.hover = float(rng.uniform(0.06, 0.08))
-        self.carry_z = float(rng.uniform(0.11, 0.14))
-        self.arc_lift = float(rng.uniform(0.02, 0.04))
-        self.arc_side = float(rng.choice([-1, 1]) * rng.uniform(0.03, 0.05))
-        self.retreat_lift = float(rng.uniform(0.06, 0.09))
-        self.start_xy = start_pose(seed)[:2]
+        self.hover, self.carry_z, self.arc_lift = self.HOVER, self.CARRY_Z, self.ARC_LIFT
+        self.arc_side, self.retreat_lift = self.ARC_SIDE, self.RETREAT_LIFT
+        self.seed = int(seed)
         # The carry's arc runs from where the target starts to the container, through a point
-        # `arc_side` to the side of the halfway point and `arc_lift` higher.
+        # `arc_side` to the left of the halfway point (seen along the travel) and `arc_lift` higher.
         a = np.array(task.target.position[:2])
         b = np.array(task.container.position[:2])
         self._pick_xy, self._place_xy = a, b
@@ -233,8 +243,9 @@ class Expert:
         if state.held is None and state.support[ti] == self.task.container_index:
             if state.opening < 1.0:
                 return Plan("release", None, 1.0)
-            rx, ry = np.array([cx, cy]) + 0.35 * (self.start_xy - np.array([cx, cy]))
-            goal = pose_at(rx, ry, place_z + self.retreat_lift)
+            # Straight up from where it let go: a retreat towards the start pose would head for a
+            # place the image no longer shows.
+            goal = pose_at(pose[0], pose[1], place_z + self.retreat_lift)
             if np.abs(goal[:3] - pose[:3]).max() < REACH_METRES:
                 return Plan("done", goal, 1.0)
             return Plan("retreat", goal, 1.0)
