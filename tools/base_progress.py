@@ -1,14 +1,17 @@
 """Progress of a long training run, measured at its checkpoints: the training loss, image reliance
 (teacher-forced action accuracy with each frame's own image against another episode's) on
-held-out frames, and a short closed loop. Appends one JSON line per evaluated step to
+held-out frames, the replay of its own training episodes (`tools/replay_check.py`: how many it
+acts out, and the share of their frames it answers whole) and a short closed loop. Appends one JSON line per evaluated step to
 `RUN/progress.jsonl` and prints the table of all of them; steps already there are skipped, so it
 can be re-run while the run trains.
 
     python tools/base_progress.py --run runs/base_mini --data_root data/base_world
     python tools/base_progress.py --run runs/base_mini --data_root data/base_world --steps 2000,4000 --episodes 20
 
-Each evaluation is `eval.py` in its own process (offline with `--episodes` held-out episodes, then
-`--closed_loop` on `in_distribution`), so this tool holds no model itself.
+Each evaluation runs in its own processes (`eval.py` offline on `--offline_episodes` held-out
+episodes, `tools/replay_check.py` on `--replay_episodes` training episodes, `eval.py --closed_loop`
+on `in_distribution`), so this tool holds no model itself. The replay is the first gate: a
+checkpoint that cannot act out the episodes it was trained on will not act out new ones.
 """
 
 from __future__ import annotations
@@ -40,11 +43,26 @@ def training_loss(run: str, step: int, window: int = 3) -> float | None:
     return sum(losses[-window:]) / len(losses[-window:]) if losses else None
 
 
-def evaluate(run: str, step: int, data_root: str, episodes: int, offline_episodes: int) -> dict:
+def replay(run: str, step: int, data_root: str, episodes: int, out: str) -> dict:
+    """`tools/replay_check.py` on the first `episodes` training episodes: {"replay_success": k,
+    "replay_episodes": n, "replay_whole_action": the share of their trained frames answered whole}."""
+    if episodes <= 0:
+        return {}
+    command = [sys.executable, os.path.join(ROOT, "tools", "replay_check.py"), f"--checkpoint={run}", f"--step={step}",
+               f"--data_root={data_root}", f"--episodes={episodes}", f"--batch={episodes}", f"--out={out}", "--json"]
+    lines = subprocess.run(command, check=True, capture_output=True, text=True).stdout.strip().splitlines()
+    summary = json.loads(lines[-1])
+    return {"replay_success": summary["successes"], "replay_episodes": summary["episodes"],
+            "replay_whole_action": summary["on_path"]["whole_action"]}
+
+
+def evaluate(run: str, step: int, data_root: str, episodes: int, offline_episodes: int,
+             replay_episodes: int = 0) -> dict:
     out = os.path.join(run, "progress", str(step))
     common = [sys.executable, os.path.join(ROOT, "eval.py"), f"--checkpoint={run}", f"--step={step}"]
     subprocess.run(common + [f"--data_root={data_root}", f"--episodes={offline_episodes}",
                              f"--out={out}/offline"], check=True, stdout=subprocess.DEVNULL)
+    replayed = replay(run, step, data_root, replay_episodes, f"{out}/replay")
     subprocess.run(common + ["--closed_loop", "--suites=in_distribution", "--view=train", f"--episodes={episodes}",
                              f"--out={out}/closed_loop"], check=True, stdout=subprocess.DEVNULL)
     with open(os.path.join(out, "offline", "report.json")) as f:
@@ -57,7 +75,15 @@ def evaluate(run: str, step: int, data_root: str, episodes: int, offline_episode
             "action_reliance": reliance.get("image_reliance", {}).get("ACTION"),
             "action_loss_increase": reliance.get("loss_increase", {}).get("ACTION"),
             "success": cell["successes"], "episodes": cell["episodes"], "wilson_95": cell["wilson_95"],
-            "grasp_rate": cell.get("grasp_rate"), "closest_approach_m": cell.get("median_min_target_distance_m")}
+            "grasp_rate": cell.get("grasp_rate"), "closest_approach_m": cell.get("median_min_target_distance_m"),
+            **replayed}
+
+
+def replay_cell(record: dict) -> str:
+    """The replay column, e.g. "3/8 (0.912)"; "-" for a record made without a replay."""
+    if "replay_success" not in record:
+        return "-"
+    return f"{record['replay_success']}/{record['replay_episodes']} ({record['replay_whole_action']:.3f})"
 
 
 def main(argv=None) -> int:
@@ -67,6 +93,8 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", default="", help="comma-separated steps (default: every checkpoint not yet done)")
     parser.add_argument("--episodes", type=int, default=10, help="closed-loop in_distribution episodes")
     parser.add_argument("--offline_episodes", type=int, default=4, help="held-out episodes of the offline eval")
+    parser.add_argument("--replay_episodes", type=int, default=8,
+                        help="training episodes replayed (tools/replay_check.py); 0 skips the replay")
     args = parser.parse_args(argv)
     path = os.path.join(args.run, "progress.jsonl")
     done = []
@@ -77,15 +105,17 @@ def main(argv=None) -> int:
     for step in wanted:
         if any(record["step"] == step for record in done):
             continue
-        record = evaluate(args.run, step, args.data_root, args.episodes, args.offline_episodes)
+        record = evaluate(args.run, step, args.data_root, args.episodes, args.offline_episodes, args.replay_episodes)
         with open(path, "a") as f:
             f.write(json.dumps(record) + "\n")
         done.append(record)
-    print("step   loss    action acc  image reliance  loss increase  closed loop (in_distribution)  grasps  closest")
+    print("step   loss    action acc  image reliance  loss increase  replay (whole frames)  "
+          "closed loop (in_distribution)  grasps  closest")
     for r in sorted(done, key=lambda r: r["step"]):
         fmt = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
         print(f"{r['step']:<6} {fmt(r['loss'], '.3f'):<7} {fmt(r['action_accuracy'], '.3f'):<11} "
               f"{fmt(r['action_reliance'], '+.3f'):<15} {fmt(r['action_loss_increase'], '+.3f'):<14} "
+              f"{replay_cell(r):<22} "
               f"{r['success']}/{r['episodes']} [{r['wilson_95'][0]:.2f}, {r['wilson_95'][1]:.2f}]"
               f"{'':<13} {fmt(r.get('grasp_rate'), '.2f'):<7} "
               + ("-" if r.get("closest_approach_m") is None else f"{100 * r['closest_approach_m']:.1f} cm"))

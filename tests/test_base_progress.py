@@ -1,0 +1,31 @@
+"""tools/base_progress.py: its replay gate runs tools/replay_check.py on a checkpoint in its own
+process and reads back what that prints; its table shows records made with and without a replay."""
+
+import json
+
+
+def test_the_replay_gate_reads_the_replay_of_a_real_checkpoint(load_tool, small_synthetic_world,
+                                                               random_checkpoint_dir, tmp_path):
+    tool = load_tool("base_progress")
+    replayed = tool.replay(str(random_checkpoint_dir), 0, small_synthetic_world, 1, str(tmp_path / "replay"))
+    on_path = json.loads((tmp_path / "replay" / "on_path.json").read_text())
+    assert replayed == {"replay_success": 0, "replay_episodes": 1, "replay_whole_action": on_path["whole_action"]}
+    assert on_path["frames"] > 20
+    assert tool.replay(str(random_checkpoint_dir), 0, small_synthetic_world, 0, str(tmp_path / "none")) == {}
+    assert not (tmp_path / "none").exists()
+
+
+def test_the_table_shows_the_replay_where_a_record_has_one(load_tool, tmp_path, capsys):
+    tool = load_tool("base_progress")
+    run = tmp_path / "run"
+    run.mkdir()
+    common = {"loss": 0.9, "action_accuracy": 0.7, "action_reliance": 0.01, "action_loss_increase": 0.05,
+              "success": 0, "episodes": 10, "wilson_95": [0.0, 0.28]}
+    records = [{"step": 1000, **common},
+               {"step": 2000, **common, "replay_success": 3, "replay_episodes": 8, "replay_whole_action": 0.9125}]
+    (run / "progress.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert tool.main(["--run", str(run), "--data_root", "unused", "--steps", "1000,2000"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "replay (whole frames)" in lines[0]
+    assert lines[1].startswith("1000") and " - " in lines[1] and "0/10" in lines[1]
+    assert lines[2].startswith("2000") and "3/8 (0.912)" in lines[2]
