@@ -397,3 +397,22 @@ def test_closed_loop_records_grasps_and_the_closest_approach():
     summary = expert.summaries["in_distribution"]["train"]
     assert summary["grasp_rate"] == 1.0 and summary["median_min_target_distance_m"] < 0.01
     assert still.summaries["in_distribution"]["train"]["grasp_rate"] == 0.0
+
+
+def test_no_label_depends_on_a_choice_the_image_does_not_show(load_tool):
+    """tools/label_ambiguity.py: no other seed's expert acts differently from any visited state and
+    no motion is off the quantum grid; an expert that draws its hover height per seed is caught."""
+    from ecot_jax.sim.expert import Expert
+
+    tool = load_tool("label_ambiguity")
+    report = tool.measure(episodes=3, other_seeds=2)
+    assert report["frames"] > 60 and report["hidden"] == 0.0 and report["sub_quantum"] == 0.0
+
+    class DrawnHover(Expert):
+        def __init__(self, task, seed):
+            super().__init__(task, seed)
+            self.hover = float(np.random.default_rng(seed).uniform(0.06, 0.08))
+
+    tool.Expert = DrawnHover
+    drawn = tool.measure(episodes=3, other_seeds=2)
+    assert drawn["hidden"] > 0.03 and drawn["per_phase"]["approach"]["hidden"] > 0.1
