@@ -26,6 +26,6 @@ def test_the_table_shows_the_replay_where_a_record_has_one(load_tool, tmp_path, 
     (run / "progress.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     assert tool.main(["--run", str(run), "--data_root", "unused", "--steps", "1000,2000"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert "replay (whole frames)" in lines[0]
+    assert "replay (whole frames)" in lines[0] and "grounding" in lines[0]
     assert lines[1].startswith("1000") and " - " in lines[1] and "0/10" in lines[1]
     assert lines[2].startswith("2000") and "3/8 (0.912)" in lines[2]

@@ -141,6 +141,9 @@ def test_eval_cli_end_to_end_on_a_random_checkpoint(world_and_checkpoint):
                 "image_reliance"):
         assert key in metrics, key
     assert metrics["image_reliance"]["frames"] == metrics["frames"] and "ACTION" in metrics["image_reliance"]["accuracy"]
+    # the synthetic world's own vision-language rows are scored too ("auto"), and the table says so
+    grounding = metrics["vlm_image_reliance"]
+    assert grounding["rows"] >= 2 and grounding["tokens"] > 0 and "  grounding  " in result.stdout
     assert len(metrics["action_l1_real_per_dim"]) == 7 and metrics["tokens_per_step"] <= 12
     assert report["unnorm_key"] == "bridge_orig" and report["per_episode"][0]["frames"] == metrics["frames"] > 5
     assert "MOVE:" in metrics["tag_exact_match"]  # the world's reasoning was joined
@@ -188,3 +191,31 @@ def test_image_reliance_is_zero_when_the_projector_sees_nothing(world_and_checkp
     assert all(value == 0.0 for value in blind["image_reliance"].values())
     assert all(value == 0.0 for value in blind["loss_increase"].values())
     assert image_reliance(generator, frames[:1], batcher)["image_reliance"] == {}
+
+
+def test_grounding_compares_vision_language_answers_with_another_rows_image(world_and_checkpoint):
+    """`vlm_image_reliance` scores the answer tokens of the world's LLaVA rows with their own image
+    (read as training reads it) and another row's: the random model's loss moves with the image,
+    a model whose projector is zeroed gives exactly the same numbers both ways."""
+    import jax
+
+    from ecot_jax.data.vlm import load_llava
+    from ecot_jax.eval.offline.image_reliance import vlm_image_reliance
+    from ecot_jax.inference.policy import load_generator
+
+    world, checkpoint, _ = world_and_checkpoint
+    generator, meta = load_generator(checkpoint, dtype="float32")
+    source = load_llava(f"{world}/vlm/llava_synthetic.json", f"{world}/vlm/images")
+    batcher = meta.token_batcher(generator.tokenizer, 256)
+    result = vlm_image_reliance(generator, source, batcher, rows=4, batch_size=2)
+    image_rows = sum(example.image_path is not None for example in source.examples)
+    assert result["rows"] == min(4, image_rows) >= 2 and result["tokens"] > 10
+    assert result["image_reliance"] == pytest.approx(result["accuracy"] - result["accuracy_other_image"])
+    assert result["loss_increase"] == pytest.approx(result["loss_other_image"] - result["loss"])
+    assert abs(result["loss_increase"]) > 1e-6
+
+    params = jax.tree_util.tree_map(lambda x: x, generator.sampler.params)
+    params["projector"] = jax.tree_util.tree_map(lambda x: x * 0, params["projector"])
+    generator.sampler.params = params
+    blind = vlm_image_reliance(generator, source, batcher, rows=4, batch_size=2)
+    assert blind["image_reliance"] == 0.0 and blind["loss_increase"] == 0.0 and blind["tokens"] == result["tokens"]

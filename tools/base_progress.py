@@ -1,9 +1,10 @@
 """Progress of a long training run, measured at its checkpoints: the training loss, image reliance
 (teacher-forced action accuracy with each frame's own image against another episode's) on
-held-out frames, the replay of its own training episodes (`tools/replay_check.py`: how many it
-acts out, and the share of their frames it answers whole) and a short closed loop. Appends one JSON line per evaluated step to
-`RUN/progress.jsonl` and prints the table of all of them; steps already there are skipped, so it
-can be re-run while the run trains.
+held-out frames, grounding (the same comparison on the world's vision-language answers), the
+replay of its own training episodes (`tools/replay_check.py`: how many it acts out, and the share
+of their frames it answers whole) and a short closed loop. Appends one JSON line per evaluated
+step to `RUN/progress.jsonl` and prints the table of all of them; steps already there are
+skipped, so it can be re-run while the run trains.
 
     python tools/base_progress.py --run runs/base_mini --data_root data/base_world
     python tools/base_progress.py --run runs/base_mini --data_root data/base_world --steps 2000,4000 --episodes 20
@@ -74,6 +75,8 @@ def evaluate(run: str, step: int, data_root: str, episodes: int, offline_episode
             "action_accuracy": reliance.get("accuracy", {}).get("ACTION"),
             "action_reliance": reliance.get("image_reliance", {}).get("ACTION"),
             "action_loss_increase": reliance.get("loss_increase", {}).get("ACTION"),
+            "vlm_reliance": metrics.get("vlm_image_reliance", {}).get("image_reliance"),
+            "vlm_loss_increase": metrics.get("vlm_image_reliance", {}).get("loss_increase"),
             "success": cell["successes"], "episodes": cell["episodes"], "wilson_95": cell["wilson_95"],
             "grasp_rate": cell.get("grasp_rate"), "closest_approach_m": cell.get("median_min_target_distance_m"),
             **replayed}
@@ -109,12 +112,13 @@ def main(argv=None) -> int:
         with open(path, "a") as f:
             f.write(json.dumps(record) + "\n")
         done.append(record)
-    print("step   loss    action acc  image reliance  loss increase  replay (whole frames)  "
+    print("step   loss    action acc  image reliance  loss increase  grounding (loss increase)  replay (whole frames)  "
           "closed loop (in_distribution)  grasps  closest")
     for r in sorted(done, key=lambda r: r["step"]):
         fmt = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
         print(f"{r['step']:<6} {fmt(r['loss'], '.3f'):<7} {fmt(r['action_accuracy'], '.3f'):<11} "
               f"{fmt(r['action_reliance'], '+.3f'):<15} {fmt(r['action_loss_increase'], '+.3f'):<14} "
+              f"{fmt(r.get('vlm_reliance'), '+.3f') + ' (' + fmt(r.get('vlm_loss_increase'), '+.3f') + ')':<26} "
               f"{replay_cell(r):<22} "
               f"{r['success']}/{r['episodes']} [{r['wilson_95'][0]:.2f}, {r['wilson_95'][1]:.2f}]"
               f"{'':<13} {fmt(r.get('grasp_rate'), '.2f'):<7} "

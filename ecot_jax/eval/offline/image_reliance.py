@@ -14,6 +14,10 @@ from the text; `loss_increase[kind]` (nats per token: cross-entropy with the oth
 with its own) also moves when the image only sharpens the model's belief, so it shows the first
 signs of grounding before any argmax changes.
 
+The same comparison on vision-language rows (`vlm_image_reliance`: LLaVA conversations scored on
+their answer tokens) asks whether the model reads its image at all: a colour or a box is in the
+image only, so a model that grounds what it sees answers them worse with another row's image.
+
 >>> reliance = {"ACTION": 0.31, "GRIPPER_POSITION": 0.0}
 >>> sorted(k for k, v in reliance.items() if v > 0.05)
 ['ACTION']
@@ -99,3 +103,45 @@ def image_reliance(generator, frames: Sequence, batcher, *, batch_size: int = 8)
         result["loss_other_image"][kind] = other_ce / other_scored
         result["loss_increase"][kind] = other_ce / other_scored - ce / scored
     return result
+
+
+def vlm_image_reliance(generator, source, batcher, *, rows: int = 64, batch_size: int = 8) -> dict:
+    """Teacher-forced accuracy and loss of the answer tokens of `source`'s first `rows` image rows
+    (a `data.vlm.VLMSource`; images read as training reads them), with each row's own image and
+    with the image of the row `rows // 2` places away.
+
+    Returns `{"rows", "tokens", "accuracy", "accuracy_other_image", "image_reliance", "loss",
+    "loss_other_image", "loss_increase"}` over the VLM_ANSWER tokens (nats per token); `{"rows": n}`
+    alone for fewer than two image rows.
+    """
+    wanted = [i for i, example in enumerate(source.examples) if example.image_path][:rows]
+    if len(wanted) < 2:
+        return {"rows": len(wanted)}
+    images, wanted_set = {}, set(wanted)
+    # In file order, read as training reads them (a file that fails to decode is skipped there too).
+    for element in source.dataset(seed=0, train=False, image_size=generator.image_size).as_numpy_iterator():
+        if int(element["index"]) in wanted_set:
+            images[int(element["index"])] = element["image"]
+            if len(images) == len(wanted):
+                break
+    missing = [source.examples[i].image_path for i in wanted if i not in images]
+    if missing:
+        raise ValueError(f"{source.json_path}: the images of {len(missing)} rows could not be read, e.g. {missing[0]}")
+    own = np.stack([images[i] for i in wanted])
+    other = np.roll(own, len(wanted) // 2, axis=0)
+    text_logits, params = jitted_text_logits(generator.sampler.model), generator.sampler.params
+    totals = {"own": [0, 0, 0.0], "other": [0, 0, 0.0]}
+    for start in range(0, len(wanted), batch_size):
+        chunk = wanted[start:start + batch_size]
+        batch = batcher.vlm([list(source.examples[i].turns) for i in chunk])
+        for name, pictures in (("own", own), ("other", other)):
+            correct, scored, ce = teacher_forced_hits(text_logits, params, batch,
+                                                      pictures[start:start + len(chunk)]).get("VLM_ANSWER", (0, 0, 0.0))
+            totals[name] = [totals[name][0] + correct, totals[name][1] + scored, totals[name][2] + ce]
+    (correct, scored, ce), (other_correct, _, other_ce) = totals["own"], totals["other"]
+    if not scored:
+        return {"rows": len(wanted), "tokens": 0}
+    return {"rows": len(wanted), "tokens": scored, "accuracy": correct / scored,
+            "accuracy_other_image": other_correct / scored,
+            "image_reliance": (correct - other_correct) / scored, "loss": ce / scored,
+            "loss_other_image": other_ce / scored, "loss_increase": (other_ce - ce) / scored}

@@ -39,6 +39,31 @@ class EvalSettings:
     gif_episodes: int = 4  # GIFs (and frame PNGs) for the first episodes only
     pngs_per_episode: int = 3
     progress: bool = True
+    # Vision-language rows scored with their own and another row's image (`vlm_image_reliance`):
+    # "auto" is a synthetic world's own LLaVA JSON, "" none, else a LLaVA JSON with its images beside
+    # it in `vlm_image_root` (default: the JSON's folder + "/images").
+    vlm_json: str = "auto"
+    vlm_image_root: str | None = None
+    vlm_rows: int = 64
+
+
+def _vlm_source(settings: EvalSettings, data_root: str):
+    """The vision-language rows `settings` asks to score, or None."""
+    import os
+
+    from ecot_jax.data.vlm import load_llava
+    from ecot_jax.synthetic import MANIFEST
+
+    path = settings.vlm_json
+    if path == "auto":
+        if not (Path(data_root) / MANIFEST).is_file():
+            return None
+        path = str(Path(data_root) / "vlm" / "llava_synthetic.json")
+        if not os.path.isfile(path):
+            return None
+    if not path or settings.vlm_rows <= 0:
+        return None
+    return load_llava(path, settings.vlm_image_root or str(Path(path).parent / "images"))
 
 
 def _resolve_data_root(data_root: str, progress: bool) -> str:
@@ -63,7 +88,7 @@ def evaluate(settings: EvalSettings) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
 
     from ecot_jax.data.normalization import unnormalize_actions
-    from ecot_jax.eval.offline.image_reliance import image_reliance
+    from ecot_jax.eval.offline.image_reliance import image_reliance, vlm_image_reliance
 
     layout = meta.chain_layout
     episodes = list(held_out_episodes(data_root, stats, dataset=settings.dataset, num_episodes=settings.episodes,
@@ -103,8 +128,11 @@ def evaluate(settings: EvalSettings) -> dict:
     bar.close()
     accumulator.generation_s = runner.generation_s
     metrics = accumulator.summary()
-    metrics["image_reliance"] = image_reliance(generator, [f for e in episodes for f in e.frames],
-                                               meta.token_batcher(tokenizer, meta.training_row_tokens or 512))
+    batcher = meta.token_batcher(tokenizer, meta.training_row_tokens or 512)
+    metrics["image_reliance"] = image_reliance(generator, [f for e in episodes for f in e.frames], batcher)
+    vlm_source = _vlm_source(settings, data_root)
+    if vlm_source is not None:
+        metrics["vlm_image_reliance"] = vlm_image_reliance(generator, vlm_source, batcher, rows=settings.vlm_rows)
     report = {
         "checkpoint": str(settings.checkpoint), "source": meta.source.description, "step": meta.step,
         "data_root": str(data_root), "dataset": settings.dataset, "unnorm_key": unnorm_key, "chain_layout": layout,

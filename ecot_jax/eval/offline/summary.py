@@ -8,7 +8,8 @@ action accuracy, the grounded tags, whether the policy reads its image, and the 
 ...     "action_token_accuracy": 0.61, "action_l1_normalized": 0.12, "action_l1_real": 0.012,
 ...     "tag_exact_match": {"TASK": 0.8, "PLAN": 0.3}, "box_mean_iou": 0.02, "box_recall@0.5": 0.0,
 ...     "gripper_px_error_current": 41.5, "tokens_per_step": 184.8, "steps_per_s": 3.2,
-...     "image_reliance": {"image_reliance": {"action": 0.003}}}}, "OUT"))
+...     "image_reliance": {"image_reliance": {"action": 0.003}},
+...     "vlm_image_reliance": {"rows": 64, "image_reliance": 0.002, "loss_increase": 0.011}}}, "OUT"))
 offline eval of runs/x (step 600): 70 held-out frames of 2 bridge_orig episodes
   chain parse failures   0.000  (the main job's bound: < 0.1)
   invalid actions        0.000  (the main job's bound: < 0.05)
@@ -16,6 +17,7 @@ offline eval of runs/x (step 600): 70 held-out frames of 2 bridge_orig episodes
   tags, exact match      TASK 0.80  PLAN 0.30
   boxes, gripper         box mean IoU 0.020, recall@0.5 0.000; gripper point error 41.5 px
   image reliance         action +0.003 (teacher-forced accuracy, own image minus another episode's)
+  grounding              vision-language answers +0.002, loss +0.011 nats/token with another row's image (64 rows)
   speed                  184.8 tokens/step, 3.20 steps/s
 metrics: OUT/report.json; 1 images beside it
 """
@@ -55,6 +57,10 @@ def summary_lines(report: dict, out: str) -> str:
     if reliance:
         lines.append("  image reliance         " + ", ".join(f"{kind} {value:+.3f}" for kind, value in reliance.items())
                      + " (teacher-forced accuracy, own image minus another episode's)")
+    grounding = m.get("vlm_image_reliance") or {}
+    if "image_reliance" in grounding:
+        lines.append(f"  grounding              vision-language answers {grounding['image_reliance']:+.3f}, loss "
+                     f"{grounding['loss_increase']:+.3f} nats/token with another row's image ({grounding['rows']} rows)")
     lines.append(f"  speed                  {_number(m.get('tokens_per_step'), 1)} tokens/step, "
                  f"{_number(m.get('steps_per_s'), 2)} steps/s")
     lines.append(f"metrics: {os.path.join(out, 'report.json')}; {len(report.get('images', []))} images beside it")
