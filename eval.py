@@ -48,6 +48,9 @@ flags.DEFINE_string("dtype", "auto", "Compute dtype: auto (float32 on CPU, the c
 flags.DEFINE_integer("step", None, "Checkpoint step (default: latest).")
 flags.DEFINE_integer("gif_episodes", None, "Episodes to draw (offline: 4 in all; closed loop: 2 per suite and view).")
 # Closed loop.
+flags.DEFINE_string("vlm_json", "auto", "Offline: vision-language rows scored with their own and another row's image "
+                    "(grounding): auto = a synthetic world's own, '' = none, or a LLaVA JSON (images in its folder's images/).")
+flags.DEFINE_integer("vlm_rows", 64, "Offline: how many of --vlm_json's image rows the grounding check scores.")
 flags.DEFINE_boolean("closed_loop", False, "Run episodes in the tabletop simulator instead of the offline eval.")
 flags.DEFINE_enum("policy", "checkpoint", ["checkpoint", "expert"], "Closed loop: --checkpoint's policy or the "
                   "scripted expert (no checkpoint).")
@@ -83,7 +86,8 @@ def _offline() -> int:
                             dataset=FLAGS.dataset, unnorm_key=FLAGS.unnorm_key,
                             episodes=4 if FLAGS.episodes is None else (FLAGS.episodes or None),
                             batch_size=FLAGS.batch_size, max_new_tokens=FLAGS.max_new_tokens, dtype=FLAGS.dtype,
-                            step=FLAGS.step, gif_episodes=4 if FLAGS.gif_episodes is None else FLAGS.gif_episodes)
+                            step=FLAGS.step, gif_episodes=4 if FLAGS.gif_episodes is None else FLAGS.gif_episodes,
+                            vlm_json=FLAGS.vlm_json, vlm_rows=FLAGS.vlm_rows)
     report = evaluate(settings)
     from ecot_jax.eval.offline.summary import summary_lines
 

@@ -219,3 +219,16 @@ def test_grounding_compares_vision_language_answers_with_another_rows_image(worl
     generator.sampler.params = params
     blind = vlm_image_reliance(generator, source, batcher, rows=4, batch_size=2)
     assert blind["image_reliance"] == 0.0 and blind["loss_increase"] == 0.0 and blind["tokens"] == result["tokens"]
+
+
+def test_which_vision_language_rows_the_grounding_check_scores(world_and_checkpoint, tmp_path):
+    from ecot_jax.eval.offline.run import EvalSettings, _vlm_source
+
+    world, checkpoint, _ = world_and_checkpoint
+    auto = _vlm_source(EvalSettings(checkpoint=str(checkpoint)), world)
+    assert auto.json_path == f"{world}/vlm/llava_synthetic.json" and auto.examples
+    assert _vlm_source(EvalSettings(checkpoint=str(checkpoint)), str(tmp_path)) is None    # not a synthetic world
+    assert _vlm_source(EvalSettings(checkpoint=str(checkpoint), vlm_json=""), world) is None
+    assert _vlm_source(EvalSettings(checkpoint=str(checkpoint), vlm_rows=0), world) is None
+    with pytest.raises(FileNotFoundError, match="missing.json"):
+        _vlm_source(EvalSettings(checkpoint=str(checkpoint), vlm_json=str(tmp_path / "missing.json")), world)
