@@ -27,19 +27,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's 
 import numpy as np  # noqa: E402
 
 from ecot_jax.sim.env import TabletopEnv  # noqa: E402
-from ecot_jax.sim.expert import QUANTUM_METRES, QUANTUM_RADIANS, Expert  # noqa: E402
+from ecot_jax.sim.expert import MAX_EPISODE_STEPS, QUANTUM_METRES, QUANTUM_RADIANS, Expert  # noqa: E402
 from ecot_jax.sim.tasks import sample_task  # noqa: E402
 
 QUANTA = np.array([QUANTUM_METRES] * 3 + [QUANTUM_RADIANS] * 3)
-MAX_STEPS = 200
 
 
 def measure(episodes: int = 40, other_seeds: int = 8, seed: int = 0) -> dict:
     """Shares of the visited frames whose label is hidden or sub-quantum, overall and per phase."""
     rng = np.random.default_rng(seed)
     env = TabletopEnv(render=False)
-    env.end_on_success, env.max_steps = False, MAX_STEPS
-    frames, hidden, sub_quantum = 0, 0, 0
+    env.end_on_success, env.max_steps = False, MAX_EPISODE_STEPS
     per_phase = collections.defaultdict(lambda: [0, 0, 0])   # phase -> [frames, hidden, sub_quantum]
     for index in range(episodes):
         episode_seed = 1000 + index
@@ -52,9 +50,6 @@ def measure(episodes: int = 40, other_seeds: int = 8, seed: int = 0) -> dict:
             is_hidden = any(bool(np.any(np.abs(other.act(env.state)[0] - action) > 1e-6)) for other in others)
             off_grid = np.abs(action[:6] / QUANTA - np.round(action[:6] / QUANTA)) > 1e-3
             is_sub_quantum = bool(np.any(off_grid))
-            frames += 1
-            hidden += is_hidden
-            sub_quantum += is_sub_quantum
             counts = per_phase[phase]
             counts[0] += 1
             counts[1] += is_hidden
@@ -64,6 +59,7 @@ def measure(episodes: int = 40, other_seeds: int = 8, seed: int = 0) -> dict:
             env.step(action.astype(np.float64))
             if env.done:
                 break
+    frames, hidden, sub_quantum = (sum(counts[i] for counts in per_phase.values()) for i in range(3))
     return {"episodes": episodes, "other_seeds": other_seeds, "frames": frames,
             "hidden": round(hidden / frames, 3), "sub_quantum": round(sub_quantum / frames, 3),
             "per_phase": {phase: {"frames": n, "hidden": round(h / n, 3), "sub_quantum": round(q / n, 3)}

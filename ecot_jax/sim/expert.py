@@ -202,22 +202,19 @@ class Plan:
 
 
 class Expert:
-    """Acts for one episode of `task` (`seed`, the env's, is kept for the callers' bookkeeping: the
-    episode is a function of (seed, task) through the env's start pose and cameras). Stateless:
-    `plan(state)` and `act(state)` depend on the state alone, and nothing they depend on is hidden
-    from the camera (the module docstring)."""
+    """Acts for one episode of `task`. `seed` (the env's) does not change what it does: the episode
+    is a function of (seed, task) through the env's start pose and cameras. Stateless: `plan(state)`
+    and `act(state)` depend on the state alone, and nothing they depend on is hidden from the
+    camera (the module docstring)."""
 
-    HOVER = 0.07          # the approach's height above the grasp height (m)
-    CARRY_Z = 0.125       # the tool's height while carrying (m)
-    ARC_LIFT = 0.03       # the carry's midpoint is this much higher (m) ...
-    ARC_SIDE = 0.04       # ... and this far to the left of the straight line (m)
-    RETREAT_LIFT = 0.075  # the retreat's height above the resting height of what was placed (m)
+    hover = 0.07          # the approach's height above the grasp height (m)
+    carry_z = 0.125       # the tool's height while carrying (m)
+    arc_lift = 0.03       # the carry's midpoint is this much higher (m) ...
+    arc_side = 0.04       # ... and this far to the left of the straight line (m)
+    retreat_lift = 0.075  # the retreat's height above the resting height of what was placed (m)
 
     def __init__(self, task: Task, seed: int):
         self.task = task
-        self.hover, self.carry_z, self.arc_lift = self.HOVER, self.CARRY_Z, self.ARC_LIFT
-        self.arc_side, self.retreat_lift = self.ARC_SIDE, self.RETREAT_LIFT
-        self.seed = int(seed)
         # The carry's arc runs from where the target starts to the container, through a point
         # `arc_side` to the left of the halfway point (seen along the travel) and `arc_lift` higher.
         a = np.array(task.target.position[:2])

@@ -64,6 +64,39 @@ def jitted_text_logits(model):
     return jax.jit(text_logits)
 
 
+METRICS = ("accuracy", "accuracy_other_image", "image_reliance", "loss", "loss_other_image", "loss_increase")
+
+
+def own_and_other_image(generator, batches, images: np.ndarray) -> dict[str, dict[str, float]]:
+    """`{metric: {kind: value}}` (`METRICS`, and "tokens": the scored tokens per kind) of
+    teacher-forced next-token predictions over `batches` (`TokenBatch`es, consecutive rows of
+    `images` uint8[N, H, W, 3]), each row scored with its own image and with the image `N // 2`
+    rows away."""
+    text_logits, params = jitted_text_logits(generator.sampler.model), generator.sampler.params
+    others = np.roll(images, len(images) // 2, axis=0)
+    totals: dict[str, dict[str, list[float]]] = {"own": {}, "other": {}}
+    start = 0
+    for batch in batches:
+        rows = batch.tokens.shape[0]
+        for name, pictures in (("own", images), ("other", others)):
+            for kind, counts in teacher_forced_hits(text_logits, params, batch, pictures[start:start + rows]).items():
+                total = totals[name].setdefault(kind, [0, 0, 0.0])
+                for i, count in enumerate(counts):
+                    total[i] += count
+        start += rows
+    result = {metric: {} for metric in (*METRICS, "tokens")}
+    for kind, (correct, scored, ce) in totals["own"].items():
+        result["tokens"][kind] = scored
+        other_correct, other_scored, other_ce = totals["other"][kind]
+        result["accuracy"][kind] = correct / scored
+        result["accuracy_other_image"][kind] = other_correct / other_scored
+        result["image_reliance"][kind] = correct / scored - other_correct / other_scored
+        result["loss"][kind] = ce / scored
+        result["loss_other_image"][kind] = other_ce / other_scored
+        result["loss_increase"][kind] = other_ce / other_scored - ce / scored
+    return result
+
+
 def image_reliance(generator, frames: Sequence, batcher, *, batch_size: int = 8) -> dict:
     """Teacher-forced accuracy per token kind with own and with other frames' images.
 
@@ -76,33 +109,17 @@ def image_reliance(generator, frames: Sequence, batcher, *, batch_size: int = 8)
     fewer than two frames.
     """
     frames = list(frames)
-    result = {"frames": len(frames), "accuracy": {}, "accuracy_other_image": {}, "image_reliance": {},
-              "loss": {}, "loss_other_image": {}, "loss_increase": {}}
     if len(frames) < 2:
-        return result
-    text_logits, params = jitted_text_logits(generator.sampler.model), generator.sampler.params
-    images = np.stack([f.model_image for f in frames])
-    others = np.roll(images, len(frames) // 2, axis=0)
-    totals: dict[str, dict[str, list[float]]] = {"own": {}, "other": {}}
-    for start in range(0, len(frames), batch_size):
-        chunk = frames[start:start + batch_size]
-        action_ids = np.stack([batcher.action_tokenizer.encode(f.normalized_action) for f in chunk])
-        batch = batcher.robot([f.instruction for f in chunk], [f.chain or "" for f in chunk], action_ids)
-        for name, pictures in (("own", images), ("other", others)):
-            hits = teacher_forced_hits(text_logits, params, batch, pictures[start:start + len(chunk)])
-            for kind, counts in hits.items():
-                total = totals[name].setdefault(kind, [0, 0, 0.0])
-                for i, count in enumerate(counts):
-                    total[i] += count
-    for kind, (correct, scored, ce) in totals["own"].items():
-        other_correct, other_scored, other_ce = totals["other"][kind]
-        result["accuracy"][kind] = correct / scored
-        result["accuracy_other_image"][kind] = other_correct / other_scored
-        result["image_reliance"][kind] = correct / scored - other_correct / other_scored
-        result["loss"][kind] = ce / scored
-        result["loss_other_image"][kind] = other_ce / other_scored
-        result["loss_increase"][kind] = other_ce / other_scored - ce / scored
-    return result
+        return {"frames": len(frames), **{metric: {} for metric in METRICS}}
+
+    def batches():
+        for start in range(0, len(frames), batch_size):
+            chunk = frames[start:start + batch_size]
+            action_ids = np.stack([batcher.action_tokenizer.encode(f.normalized_action) for f in chunk])
+            yield batcher.robot([f.instruction for f in chunk], [f.chain or "" for f in chunk], action_ids)
+
+    result = own_and_other_image(generator, batches(), np.stack([f.model_image for f in frames]))
+    return {"frames": len(frames), **{metric: result[metric] for metric in METRICS}}
 
 
 def vlm_image_reliance(generator, source, batcher, *, rows: int = 64, batch_size: int = 8) -> dict:
@@ -127,21 +144,10 @@ def vlm_image_reliance(generator, source, batcher, *, rows: int = 64, batch_size
     missing = [source.examples[i].image_path for i in wanted if i not in images]
     if missing:
         raise ValueError(f"{source.json_path}: the images of {len(missing)} rows could not be read, e.g. {missing[0]}")
-    own = np.stack([images[i] for i in wanted])
-    other = np.roll(own, len(wanted) // 2, axis=0)
-    text_logits, params = jitted_text_logits(generator.sampler.model), generator.sampler.params
-    totals = {"own": [0, 0, 0.0], "other": [0, 0, 0.0]}
-    for start in range(0, len(wanted), batch_size):
-        chunk = wanted[start:start + batch_size]
-        batch = batcher.vlm([list(source.examples[i].turns) for i in chunk])
-        for name, pictures in (("own", own), ("other", other)):
-            correct, scored, ce = teacher_forced_hits(text_logits, params, batch,
-                                                      pictures[start:start + len(chunk)]).get("VLM_ANSWER", (0, 0, 0.0))
-            totals[name] = [totals[name][0] + correct, totals[name][1] + scored, totals[name][2] + ce]
-    (correct, scored, ce), (other_correct, _, other_ce) = totals["own"], totals["other"]
-    if not scored:
+    batches = (batcher.vlm([list(source.examples[i].turns) for i in wanted[start:start + batch_size]])
+               for start in range(0, len(wanted), batch_size))
+    result = own_and_other_image(generator, batches, np.stack([images[i] for i in wanted]))
+    if "VLM_ANSWER" not in result["tokens"]:
         return {"rows": len(wanted), "tokens": 0}
-    return {"rows": len(wanted), "tokens": scored, "accuracy": correct / scored,
-            "accuracy_other_image": other_correct / scored,
-            "image_reliance": (correct - other_correct) / scored, "loss": ce / scored,
-            "loss_other_image": other_ce / scored, "loss_increase": (other_ce - ce) / scored}
+    return {"rows": len(wanted), "tokens": result["tokens"]["VLM_ANSWER"],
+            **{metric: result[metric]["VLM_ANSWER"] for metric in METRICS}}

@@ -49,8 +49,6 @@ class EvalSettings:
 
 def _vlm_source(settings: EvalSettings, data_root: str):
     """The vision-language rows `settings` asks to score, or None."""
-    import os
-
     from ecot_jax.data.vlm import load_llava
     from ecot_jax.synthetic import MANIFEST
 
@@ -59,7 +57,7 @@ def _vlm_source(settings: EvalSettings, data_root: str):
         if not (Path(data_root) / MANIFEST).is_file():
             return None
         path = str(Path(data_root) / "vlm" / "llava_synthetic.json")
-        if not os.path.isfile(path):
+        if not Path(path).is_file():
             return None
     if not path or settings.vlm_rows <= 0:
         return None
