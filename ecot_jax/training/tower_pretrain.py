@@ -184,9 +184,10 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
 
 
 # ------------------------------------------------------------------------------ the checkpoint
-def write_checkpoint(out_dir: str | Path, params: dict, meta, init_dir: str | Path, metrics: dict) -> Path:
+def write_checkpoint(out_dir: str | Path, params: dict, meta, init_dir: str | Path, metrics: dict,
+                     record: str = "tower_pretrain.json") -> Path:
     """The init checkpoint at `init_dir` with `params` (its towers pretrained): its `meta`, tokenizer
-    and extras, plus `tower_pretrain.json` (the stage's settings and held-out accuracy). Atomic."""
+    and extras, plus `record` holding `metrics` (the stage's settings and held-out accuracy). Atomic."""
     from ecot_jax.checkpoints import Checkpointer
     from ecot_jax.fileio import atomic_directory
 
@@ -201,7 +202,7 @@ def write_checkpoint(out_dir: str | Path, params: dict, meta, init_dir: str | Pa
                 ckpt.save_tokenizer(tokenizer)
             if extras:
                 ckpt.save_extras(extras)
-        (Path(partial) / "tower_pretrain.json").write_text(json.dumps(metrics, indent=1) + "\n")
+        (Path(partial) / record).write_text(json.dumps(metrics, indent=1) + "\n")
     return out_dir
 
 
