@@ -70,8 +70,8 @@ def measure(checkpoint: str, images: np.ndarray) -> dict[str, float]:
 
 
 def scenes(folder: str, count: int, checkpoint: str) -> np.ndarray:
-    """uint8[N, S, S, 3]: the first `count` images of `folder` by name, resized as training resizes
-    frames to the checkpoint's image size."""
+    """uint8[N, S, S, 3]: the first `count` images of `folder` by name, resized to the checkpoint's
+    image size as the policy resizes camera frames."""
     from PIL import Image
 
     from ecot_jax.checkpoints import Checkpointer
@@ -86,19 +86,20 @@ def scenes(folder: str, count: int, checkpoint: str) -> np.ndarray:
 
 
 def rescaled_copy(checkpoint: str, factor: float, out: str) -> str:
-    """`checkpoint` written to `out` (atomically) with the projector's last layer x `factor`: every
-    image token is then `factor` times what it was."""
+    """`checkpoint` (DIR or DIR@STEP) written to `out` (atomically) with the projector's last layer x
+    `factor`: every image token is then `factor` times what it was."""
     import jax
 
     from ecot_jax.checkpoints import load_checkpoint
     from ecot_jax.training.tower_pretrain import write_checkpoint
 
-    params, meta = load_checkpoint(checkpoint)
+    directory, _, step = checkpoint.partition("@")
+    params, meta = load_checkpoint(directory, int(step) if step else None)
     params = jax.tree_util.tree_map(np.asarray, params)
     projector = params["projector"]
     last = max(projector, key=lambda name: int(name.removeprefix("fc")))
     projector[last] = {name: value * factor for name, value in projector[last].items()}
-    write_checkpoint(out, params, meta, checkpoint, {"layer": last, "factor": factor, "source": str(checkpoint)},
+    write_checkpoint(out, params, meta, directory, {"layer": last, "factor": factor, "source": str(checkpoint)},
                      record="projector_scale.json")
     return last
 
