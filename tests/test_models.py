@@ -72,7 +72,7 @@ def _close(a, b, atol=1e-5):
 # configs
 
 
-@pytest.mark.parametrize("name", ["tiny", "tiny_fast", "mini", "small", "7b"])
+@pytest.mark.parametrize("name", ["tiny", "tiny_fast", "mini", "mini16", "small", "7b"])
 def test_config_json_round_trip(name):
     cfg = get_model_config(name)
     assert VLAConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
@@ -81,6 +81,7 @@ def test_config_json_round_trip(name):
 def test_config_sizes_and_errors():
     cfg = get_model_config("7b")
     assert (cfg.dino.run_depth, cfg.siglip.run_depth, cfg.num_patches, cfg.vision_width) == (23, 26, 256, 2176)
+    assert (get_model_config("mini").num_patches, get_model_config("mini16").num_patches) == (64, 16)
     tiny = get_model_config("tiny")
     assert (tiny.llm.vocab_size, tiny.pad_token_id, tiny.base_vocab_size, tiny.dino.run_depth) == (1088, 1024, 1024, 2)
     with pytest.raises(ValueError, match="unknown model size 'huge'"):

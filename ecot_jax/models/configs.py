@@ -1,6 +1,6 @@
 """Model sizes: the frozen, JSON round-trippable configs of the towers, the LLM and the whole VLA.
 
-Owns the named sizes (`tiny`, `tiny_fast`, `mini`, `small`, `7b`) and the validation of every size. Example:
+Owns the named sizes (`tiny`, `tiny_fast`, `mini`, `mini16`, `small`, `7b`) and the validation of every size. Example:
 
 >>> cfg = get_model_config("7b")
 >>> cfg.dino.run_depth, cfg.siglip.run_depth, cfg.llm.head_dim
@@ -251,6 +251,17 @@ def _mini() -> VLAConfig:
     )
 
 
+def _mini16() -> VLAConfig:
+    # `mini` on 56-px patches: 16 image tokens instead of 64, so the LLM searches a quarter as many
+    # for the object an answer names, and a robot row's sequence is ~45% shorter. Each token then
+    # stands for 15 cm of the workspace and must carry where things are inside it (the vision
+    # stage's per-cell targets). The candidate for a base that learns to look within a CPU budget
+    # (docs/results.md, "The mini-OpenVLA base").
+    cfg = _mini()
+    return cfg.replace(dino=dataclasses.replace(cfg.dino, patch_size=56),
+                       siglip=dataclasses.replace(cfg.siglip, patch_size=56))
+
+
 def _small() -> VLAConfig:
     # CPU benchmarks: big enough that matmuls dominate, small enough for seconds per step.
     return VLAConfig(
@@ -268,11 +279,11 @@ def _openvla_7b() -> VLAConfig:
     )
 
 
-MODEL_SIZES = {"tiny": _tiny, "tiny_fast": _tiny_fast, "mini": _mini, "small": _small, "7b": _openvla_7b}
+MODEL_SIZES = {"tiny": _tiny, "tiny_fast": _tiny_fast, "mini": _mini, "mini16": _mini16, "small": _small, "7b": _openvla_7b}
 
 
 def get_model_config(name: str) -> VLAConfig:
-    """`tiny` (tests, 0.3M params), `tiny_fast` (`tiny` on 64 patches), `mini` (the closed-loop recipe, 1.7M), `small` (CPU benchmarks) or `7b` (exact OpenVLA-7B)."""
+    """`tiny` (tests, 0.3M params), `tiny_fast` (`tiny` on 64 patches), `mini` (the closed-loop recipe, 1.7M), `mini16` (`mini` on 16 patches), `small` (CPU benchmarks) or `7b` (exact OpenVLA-7B)."""
     if name not in MODEL_SIZES:
         raise ValueError(f"unknown model size {name!r}; choose one of {sorted(MODEL_SIZES)}")
     return MODEL_SIZES[name]()
