@@ -113,6 +113,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.tower_pretrain.frames = 6000
     c.tower_pretrain.learning_rate = 1e-3
     c.tower_pretrain.seed = 0
+    c.tower_pretrain.scene_summary = False  # every patch token also maps the whole scene (tower_pretrain.StageSettings)
 
     c.mesh = ml_collections.ConfigDict()
     c.mesh.data = 1

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ecot_jax.training.tower_targets import (CELL_PIXELS, COLOUR_CLASSES, KIND_CLASSES, gripper_offsets,
-                                             patch_cells, render_frames)
+                                             patch_cells, render_frames, scene_map)
 
 # Cells with something in them weigh this much more in the loss: most of a frame is table.
 OBJECT_WEIGHT = 4.0
@@ -50,6 +50,10 @@ class StageSettings:
     learning_rate: float = 1e-3
     seed: int = 0
     train_towers: bool = True   # False: the head alone learns (what a linear read of the init's tokens gets)
+    # True: every patch token also answers for the whole scene (`tower_targets.scene_map`: which
+    # patches each colour and kind covers, and the gripper's cell), so the LLM can read where the
+    # named object is from any token instead of first learning to find its patch.
+    scene_summary: bool = False
 
 
 # --------------------------------------------------------------------------------- training
@@ -86,6 +90,9 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     with tqdm(total=settings.frames + held_out, desc="render", unit="frame", disable=not progress) as bar:
         images, colours, kinds, tool_points = render_frames(settings.frames + held_out, settings.seed, size,
                                                             size // CELL_PIXELS, progress=lambda: bar.update(1))
+    grid = size // CELL_PIXELS
+    summary = scene_map(colours, kinds, per_side)                             # bool[N, M, P]
+    gripper_cell = np.clip(np.floor(tool_points / CELL_PIXELS), 0, grid - 1).astype(np.int32)  # [N, 2] (u, v)
     colours, kinds = patch_cells(colours, per_side), patch_cells(kinds, per_side)
     offsets = gripper_offsets(tool_points, patch, per_side)                    # int32[N, P, 2]
     rows, columns = (np.indices((per_side, per_side)).reshape(2, -1))
@@ -95,6 +102,8 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     classes = len(COLOUR_CLASSES) + len(KIND_CLASSES)
     reach = 2 * per_side - 1                    # gripper offsets -(per_side - 1) .. per_side - 1 patches
     parts = {"cells": cells * classes, "row": per_side, "column": per_side, "offset_u": reach, "offset_v": reach}
+    if settings.scene_summary:
+        parts.update(summary=summary.shape[1] * summary.shape[2], gripper_u=grid, gripper_v=grid)
     bounds = np.cumsum([0] + list(parts.values()))
     key = jax.random.PRNGKey(settings.seed)
     head = {"kernel": jax.random.normal(key, (width, int(bounds[-1])), jnp.float32) * width ** -0.5,
@@ -113,7 +122,8 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
         named["colour"], named["kind"] = cell_logits[..., :len(COLOUR_CLASSES)], cell_logits[..., len(COLOUR_CLASSES):]
         return named
 
-    def loss_fn(train, batch_images, colour, kind, offset):
+    def loss_fn(train, batch_images, targets):
+        colour, kind, offset = targets["colour"], targets["kind"], targets["offset"]
         logits = logits_of(train, batch_images)
         weight = jnp.where((colour > 0) | (kind > 0), OBJECT_WEIGHT, 1.0)
         ce = optax.softmax_cross_entropy_with_integer_labels
@@ -124,7 +134,18 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
         shape = logits["row"].shape[:2]
         where = (ce(logits["row"], jnp.broadcast_to(rows, shape)) + ce(logits["column"], jnp.broadcast_to(columns, shape))
                  + ce(logits["offset_u"], offset[..., 0]) + ce(logits["offset_v"], offset[..., 1]))
-        return (what * weight).sum() / weight.sum() + where.mean()
+        loss = (what * weight).sum() / weight.sum() + where.mean()
+        if settings.scene_summary:
+            # The same scene-wide answer from every token: a binary map per class (summed over its
+            # patches, so each class's map weighs like one of the classifications above) and the
+            # gripper's cell along each axis.
+            map_logits = logits["summary"].reshape(*shape, *summary.shape[1:])
+            bce = optax.sigmoid_binary_cross_entropy(map_logits, targets["summary"][:, None].astype(jnp.float32))
+            cell = targets["gripper_cell"][:, None]
+            loss += (bce.sum((-2, -1)) / summary.shape[2]).mean() + (
+                ce(logits["gripper_u"], jnp.broadcast_to(cell[..., 0], shape))
+                + ce(logits["gripper_v"], jnp.broadcast_to(cell[..., 1], shape))).mean()
+        return loss
 
     schedule = optax.warmup_cosine_decay_schedule(0.0, settings.learning_rate, min(200, settings.steps // 10 + 1),
                                                   settings.steps)
@@ -132,20 +153,26 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     opt_state = optimizer.init(trainable)
 
     @jax.jit
-    def step(train, opt_state, batch_images, colour, kind, offset):
-        loss, grads = jax.value_and_grad(loss_fn)(train, batch_images, colour, kind, offset)
+    def step(train, opt_state, batch_images, targets):
+        loss, grads = jax.value_and_grad(loss_fn)(train, batch_images, targets)
         updates, opt_state = optimizer.update(grads, opt_state, train)
         return optax.apply_updates(train, updates), opt_state, loss
 
     @jax.jit
     def predict(train, batch_images):
-        return {name: value.argmax(-1) for name, value in logits_of(train, batch_images).items()}
+        named = logits_of(train, batch_images)
+        guess = {name: value.argmax(-1) for name, value in named.items() if name != "summary"}
+        if "summary" in named:
+            guess["summary"] = named["summary"].reshape(*named["summary"].shape[:2], *summary.shape[1:]) > 0
+        return guess
 
     def accuracy(train) -> dict:
         """Held-out accuracy: colour and kind over cells with something in them; row, column and
-        the gripper offset (both axes right) over every patch."""
+        the gripper offset (both axes right) over every patch; with `scene_summary` also the map's
+        recall and precision (over every token's map) and the gripper's cell (both axes right)."""
         hits = dict.fromkeys(("colour", "kind", "row", "column", "gripper_offset"), 0)
         occupied_cells = patches = 0
+        found = marked = present = 0
         for start in range(settings.frames, settings.frames + held_out, 64):
             stop = min(start + 64, settings.frames + held_out)
             guess = {k: np.asarray(v) for k, v in predict(train, images[start:stop]).items()}
@@ -158,7 +185,18 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
                                            & (guess["offset_v"] == offsets[start:stop, :, 1])).sum())
             occupied_cells += int(occupied.sum())
             patches += guess["row"].size
-        return {name: hits[name] / max(occupied_cells if name in ("colour", "kind") else patches, 1) for name in hits}
+            if settings.scene_summary:
+                truth = np.broadcast_to(summary[start:stop, None], guess["summary"].shape)
+                found += int((guess["summary"] & truth).sum())
+                marked += int(guess["summary"].sum())
+                present += int(truth.sum())
+                hits.setdefault("gripper_cell", 0)
+                hits["gripper_cell"] += int(((guess["gripper_u"] == gripper_cell[start:stop, None, 0])
+                                             & (guess["gripper_v"] == gripper_cell[start:stop, None, 1])).sum())
+        result = {name: hits[name] / max(occupied_cells if name in ("colour", "kind") else patches, 1) for name in hits}
+        if settings.scene_summary:
+            result.update(summary_recall=found / max(present, 1), summary_precision=found / max(marked, 1))
+        return result
 
     rng = np.random.default_rng([settings.seed, 12])
     began = time.perf_counter()
@@ -166,8 +204,9 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     with tqdm(total=settings.steps, desc="vision stage", unit="step", disable=not progress) as bar:
         for index in range(settings.steps):
             pick = rng.integers(0, settings.frames, settings.batch)
-            trainable, opt_state, loss = step(trainable, opt_state, images[pick], colours[pick], kinds[pick],
-                                              offsets[pick])
+            targets = {"colour": colours[pick], "kind": kinds[pick], "offset": offsets[pick],
+                       "summary": summary[pick], "gripper_cell": gripper_cell[pick]}
+            trainable, opt_state, loss = step(trainable, opt_state, images[pick], targets)
             if index % 50 == 0 or index == settings.steps - 1:
                 losses.append(float(loss))
                 bar.set_postfix(loss=f"{losses[-1]:.3f}")
@@ -177,7 +216,10 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
                "first_loss": losses[0], "final_loss": losses[-1], "held_out_cell_accuracy": after, "seconds": time.perf_counter() - began}
     log(f"vision stage: held-out cell accuracy colour {after['colour']:.3f}, kind {after['kind']:.3f} "
         f"(cells with something in them); patch row {after['row']:.3f}, column {after['column']:.3f}, "
-        f"gripper offset {after['gripper_offset']:.3f}; loss {losses[-1]:.3f}, {metrics['seconds']:.0f} s")
+        f"gripper offset {after['gripper_offset']:.3f}"
+        + (f"; scene map recall {after['summary_recall']:.3f}, precision {after['summary_precision']:.3f}, "
+           f"gripper cell {after['gripper_cell']:.3f}" if settings.scene_summary else "")
+        + f"; loss {losses[-1]:.3f}, {metrics['seconds']:.0f} s")
     out = dict(params)
     out.update({name: jax.device_get(trainable.get("towers", tower_params)[name]) for name in towers})
     return out, metrics
@@ -216,7 +258,8 @@ def pretrained_dir(init_dir: str | Path, settings: StageSettings, data_root: str
 def settings_from_config(stage) -> StageSettings:
     """`config.tower_pretrain` (ConfigDict) -> StageSettings."""
     return StageSettings(steps=int(stage.steps), batch=int(stage.batch), frames=int(stage.frames),
-                         learning_rate=float(stage.learning_rate), seed=int(stage.seed))
+                         learning_rate=float(stage.learning_rate), seed=int(stage.seed),
+                         scene_summary=bool(stage.get("scene_summary", False)))
 
 
 def ensure_pretrained_towers(config):

@@ -118,6 +118,28 @@ def render_frames(count: int, seed: int, image_size: int, grid: int, progress=No
     return np.stack(images), np.stack(colours), np.stack(kinds), np.stack(tool_points).astype(np.float32)
 
 
+def scene_map(colours: np.ndarray, kinds: np.ndarray, per_side: int) -> np.ndarray:
+    """Cell classes uint8[N, G, G] (colour and kind) -> the scene's map bool[N, M, per_side ** 2]:
+    for each colour class and each kind class but "none" (M of them, colours first), whether any
+    cell of that class lies in each patch (row-major). The vision stage's `scene_summary` asks every
+    patch token for this whole map, so any one token (or their mean) tells where each colour and
+    kind is.
+
+    >>> colour = np.zeros((1, 4, 4), np.uint8); colour[0, 3, 0] = colour_class("red")
+    >>> kind = np.zeros((1, 4, 4), np.uint8); kind[0, 3, 0] = kind_class("ball")
+    >>> m = scene_map(colour, kind, per_side=2)
+    >>> m.shape, m[0, colour_class("red") - 1].tolist(), int(m.sum())
+    ((1, 12, 4), [False, False, True, False], 2)
+    """
+    planes = []
+    for classes, names in ((colours, COLOUR_CLASSES), (kinds, KIND_CLASSES)):
+        one_hot = classes[:, None] == np.arange(1, len(names), dtype=classes.dtype)[None, :, None, None]
+        n, m, g, _ = one_hot.shape
+        c = g // per_side
+        planes.append(one_hot.reshape(n, m, per_side, c, per_side, c).any(axis=(3, 5)).reshape(n, m, per_side ** 2))
+    return np.concatenate(planes, axis=1)
+
+
 def patch_cells(classes: np.ndarray, patches_per_side: int) -> np.ndarray:
     """uint8[N, G, G] cell classes -> int32[N, P, C * C] (C cells per patch side), patches in the
     towers' row-major order."""
