@@ -124,3 +124,40 @@ def test_with_train_towers_off_only_the_head_learns(random_checkpoint_dir):
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(kept)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))     # no update, no weight decay
     assert metrics["final_loss"] < metrics["first_loss"]
+
+
+def test_the_scene_map_marks_the_patches_each_colour_and_kind_covers():
+    colour = np.zeros((1, 4, 4), np.uint8)
+    kind = np.zeros((1, 4, 4), np.uint8)
+    colour[0, 0, 3], kind[0, 0, 3] = tower_targets.colour_class("red"), tower_targets.kind_class("ball")
+    for cell in ((2, 0), (2, 1), (3, 0)):
+        colour[(0, *cell)], kind[(0, *cell)] = tower_targets.colour_class("blue"), tower_targets.kind_class("bowl")
+    scene = tower_targets.scene_map(colour, kind, per_side=2)[0]
+    colours = len(tower_targets.COLOUR_CLASSES) - 1
+
+    def plane(name, kind_plane=False):
+        index = (tower_targets.kind_class(name) - 1 + colours) if kind_plane else tower_targets.colour_class(name) - 1
+        return scene[index].tolist()
+
+    assert scene.shape == (colours + len(tower_targets.KIND_CLASSES) - 1, 4)
+    assert plane("red") == [False, True, False, False] and plane("ball", True) == [False, True, False, False]
+    assert plane("blue") == [False, False, True, False] and plane("bowl", True) == [False, False, True, False]
+    assert not any(plane("gripper")) and int(scene.sum()) == 4
+
+
+def test_with_scene_summary_every_token_learns_the_scene_map(random_checkpoint_dir):
+    import dataclasses
+
+    params, meta = load_checkpoint(random_checkpoint_dir)
+    settings = dataclasses.replace(SETTINGS, scene_summary=True)
+    _, metrics = tower_pretrain.pretrain_towers(params, meta.model, settings, progress=False, log=lambda _: None)
+    accuracy = metrics["held_out_cell_accuracy"]
+    assert {"summary_recall", "summary_precision", "gripper_cell"} <= set(accuracy)
+    assert all(0.0 <= v <= 1.0 for v in accuracy.values())
+    assert metrics["final_loss"] < metrics["first_loss"]
+    # It is its own cached init, and a config turns it on.
+    config = _config(random_checkpoint_dir, "root", steps=SETTINGS.steps)
+    config.tower_pretrain.scene_summary = True
+    assert tower_pretrain.settings_from_config(config.tower_pretrain) == settings
+    assert tower_pretrain.pretrained_dir(random_checkpoint_dir, settings, "root") != \
+        tower_pretrain.pretrained_dir(random_checkpoint_dir, SETTINGS, "root")
