@@ -126,37 +126,33 @@ def test_with_train_towers_off_only_the_head_learns(random_checkpoint_dir):
     assert metrics["final_loss"] < metrics["first_loss"]
 
 
-def test_every_patch_learns_where_each_colour_and_kind_is_from_it():
+def test_the_scene_map_marks_the_patches_each_colour_and_kind_covers():
     colour = np.zeros((1, 4, 4), np.uint8)
     kind = np.zeros((1, 4, 4), np.uint8)
     colour[0, 0, 3], kind[0, 0, 3] = tower_targets.colour_class("red"), tower_targets.kind_class("ball")
-    for cell in ((2, 0), (2, 1), (3, 0), (3, 1)):       # a blue bowl filling patch (row 1, col 0)
+    for cell in ((2, 0), (2, 1), (3, 0)):
         colour[(0, *cell)], kind[(0, *cell)] = tower_targets.colour_class("blue"), tower_targets.kind_class("bowl")
-    offsets = tower_targets.class_offsets(colour, kind, per_side=2)[0]      # [patch, class, (u, v)]
+    scene = tower_targets.scene_map(colour, kind, per_side=2)[0]
     colours = len(tower_targets.COLOUR_CLASSES) - 1
-    absent = tower_targets.absent_offset(2)
 
-    def seen_from(patch, name, kind_plane=False):
+    def plane(name, kind_plane=False):
         index = (tower_targets.kind_class(name) - 1 + colours) if kind_plane else tower_targets.colour_class(name) - 1
-        u, v = offsets[patch, index] - 1          # back to whole patches (per_side - 1 = here)
-        return (int(u), int(v)) if offsets[patch, index, 0] != absent else None
+        return scene[index].tolist()
 
-    assert offsets.shape == (4, colours + len(tower_targets.KIND_CLASSES) - 1, 2)
-    # From patch 0 (top left): the red ball one patch right, the blue bowl one patch down.
-    assert seen_from(0, "red") == seen_from(0, "ball", True) == (1, 0)
-    assert seen_from(0, "blue") == seen_from(0, "bowl", True) == (0, 1)
-    assert seen_from(3, "red") == (0, -1) and seen_from(3, "bowl", True) == (-1, 0)
-    assert seen_from(0, "gripper") is None and seen_from(2, "plate", True) is None
+    assert scene.shape == (colours + len(tower_targets.KIND_CLASSES) - 1, 4)
+    assert plane("red") == [False, True, False, False] and plane("ball", True) == [False, True, False, False]
+    assert plane("blue") == [False, False, True, False] and plane("bowl", True) == [False, False, True, False]
+    assert not any(plane("gripper")) and int(scene.sum()) == 4
 
 
-def test_with_scene_summary_the_stage_learns_the_scene_from_every_token(random_checkpoint_dir):
+def test_with_scene_summary_every_token_learns_the_scene_map(random_checkpoint_dir):
     import dataclasses
 
     params, meta = load_checkpoint(random_checkpoint_dir)
     settings = dataclasses.replace(SETTINGS, scene_summary=True)
     _, metrics = tower_pretrain.pretrain_towers(params, meta.model, settings, progress=False, log=lambda _: None)
     accuracy = metrics["held_out_cell_accuracy"]
-    assert {"class_offset", "class_absent", "gripper_cell"} <= set(accuracy)
+    assert {"summary_recall", "summary_precision", "gripper_cell"} <= set(accuracy)
     assert all(0.0 <= v <= 1.0 for v in accuracy.values())
     assert metrics["final_loss"] < metrics["first_loss"]
     # It is its own cached init, and a config turns it on.

@@ -33,11 +33,11 @@ from pathlib import Path
 import numpy as np
 
 from ecot_jax.training.tower_targets import (CELL_PIXELS, COLOUR_CLASSES, KIND_CLASSES, gripper_offsets,
-                                             absent_offset, class_offsets, patch_cells, render_frames)
+                                             patch_cells, render_frames, scene_map)
 
 # Cells with something in them weigh this much more in the loss: most of a frame is table.
 OBJECT_WEIGHT = 4.0
-VERSION = 4                     # bump when the renders or the objective change (new cache keys)
+VERSION = 3                     # bump when the renders or the objective change (new cache keys)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,9 +50,9 @@ class StageSettings:
     learning_rate: float = 1e-3
     seed: int = 0
     train_towers: bool = True   # False: the head alone learns (what a linear read of the init's tokens gets)
-    # True: every patch token also answers for the whole scene (`tower_targets.class_offsets`: how
-    # many patches away each colour and each kind is, and the gripper's cell), so the LLM can read
-    # where the named object is from any token instead of first learning to find its patch.
+    # True: every patch token also answers for the whole scene (`tower_targets.scene_map`: which
+    # patches each colour and kind covers, and the gripper's cell), so the LLM can read where the
+    # named object is from any token instead of first learning to find its patch.
     scene_summary: bool = False
 
 
@@ -91,7 +91,7 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
         images, colours, kinds, tool_points = render_frames(settings.frames + held_out, settings.seed, size,
                                                             size // CELL_PIXELS, progress=lambda: bar.update(1))
     grid = size // CELL_PIXELS
-    summary = class_offsets(colours, kinds, per_side)                        # int32[N, P, M, 2]
+    summary = scene_map(colours, kinds, per_side)                             # bool[N, M, P]
     gripper_cell = np.clip(np.floor(tool_points / CELL_PIXELS), 0, grid - 1).astype(np.int32)  # [N, 2] (u, v)
     colours, kinds = patch_cells(colours, per_side), patch_cells(kinds, per_side)
     offsets = gripper_offsets(tool_points, patch, per_side)                    # int32[N, P, 2]
@@ -103,7 +103,7 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     reach = 2 * per_side - 1                    # gripper offsets -(per_side - 1) .. per_side - 1 patches
     parts = {"cells": cells * classes, "row": per_side, "column": per_side, "offset_u": reach, "offset_v": reach}
     if settings.scene_summary:
-        parts.update(summary=summary.shape[2] * 2 * (reach + 1), gripper_u=grid, gripper_v=grid)
+        parts.update(summary=summary.shape[1] * summary.shape[2], gripper_u=grid, gripper_v=grid)
     bounds = np.cumsum([0] + list(parts.values()))
     key = jax.random.PRNGKey(settings.seed)
     head = {"kernel": jax.random.normal(key, (width, int(bounds[-1])), jnp.float32) * width ** -0.5,
@@ -136,11 +136,13 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
                  + ce(logits["offset_u"], offset[..., 0]) + ce(logits["offset_v"], offset[..., 1]))
         loss = (what * weight).sum() / weight.sum() + where.mean()
         if settings.scene_summary:
-            # The scene from every token: where each colour and kind is from here (the mean over
-            # classes weighs like two of the offsets above) and the gripper's cell along each axis.
-            summary_logits = logits["summary"].reshape(*shape, summary.shape[2], 2, reach + 1)
+            # The same scene-wide answer from every token: a binary map per class (summed over its
+            # patches, so each class's map weighs like one of the classifications above) and the
+            # gripper's cell along each axis.
+            map_logits = logits["summary"].reshape(*shape, *summary.shape[1:])
+            bce = optax.sigmoid_binary_cross_entropy(map_logits, targets["summary"][:, None].astype(jnp.float32))
             cell = targets["gripper_cell"][:, None]
-            loss += 2 * ce(summary_logits, targets["summary"]).mean() + (
+            loss += (bce.sum((-2, -1)) / summary.shape[2]).mean() + (
                 ce(logits["gripper_u"], jnp.broadcast_to(cell[..., 0], shape))
                 + ce(logits["gripper_v"], jnp.broadcast_to(cell[..., 1], shape))).mean()
         return loss
@@ -161,18 +163,16 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
         named = logits_of(train, batch_images)
         guess = {name: value.argmax(-1) for name, value in named.items() if name != "summary"}
         if "summary" in named:
-            guess["summary"] = named["summary"].reshape(*named["summary"].shape[:2], summary.shape[2], 2,
-                                                        reach + 1).argmax(-1)
+            guess["summary"] = named["summary"].reshape(*named["summary"].shape[:2], *summary.shape[1:]) > 0
         return guess
 
     def accuracy(train) -> dict:
         """Held-out accuracy: colour and kind over cells with something in them; row, column and
-        the gripper offset (both axes right) over every patch; with `scene_summary` also each
-        present class's offset (both axes right, over every token), whether absent classes are
-        called absent, and the gripper's cell (both axes right)."""
+        the gripper offset (both axes right) over every patch; with `scene_summary` also the map's
+        recall and precision (over every token's map) and the gripper's cell (both axes right)."""
         hits = dict.fromkeys(("colour", "kind", "row", "column", "gripper_offset"), 0)
         occupied_cells = patches = 0
-        found = present = absent_right = absent = 0
+        found = marked = present = 0
         for start in range(settings.frames, settings.frames + held_out, 64):
             stop = min(start + 64, settings.frames + held_out)
             guess = {k: np.asarray(v) for k, v in predict(train, images[start:stop]).items()}
@@ -186,16 +186,16 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
             occupied_cells += int(occupied.sum())
             patches += guess["row"].size
             if settings.scene_summary:
-                truth, right = summary[start:stop], (guess["summary"] == summary[start:stop]).all(-1)
-                shown = truth[..., 0] != absent_offset(per_side)
-                found, present = found + int((right & shown).sum()), present + int(shown.sum())
-                absent_right, absent = absent_right + int((right & ~shown).sum()), absent + int((~shown).sum())
+                truth = np.broadcast_to(summary[start:stop, None], guess["summary"].shape)
+                found += int((guess["summary"] & truth).sum())
+                marked += int(guess["summary"].sum())
+                present += int(truth.sum())
                 hits.setdefault("gripper_cell", 0)
                 hits["gripper_cell"] += int(((guess["gripper_u"] == gripper_cell[start:stop, None, 0])
                                              & (guess["gripper_v"] == gripper_cell[start:stop, None, 1])).sum())
         result = {name: hits[name] / max(occupied_cells if name in ("colour", "kind") else patches, 1) for name in hits}
         if settings.scene_summary:
-            result.update(class_offset=found / max(present, 1), class_absent=absent_right / max(absent, 1))
+            result.update(summary_recall=found / max(present, 1), summary_precision=found / max(marked, 1))
         return result
 
     rng = np.random.default_rng([settings.seed, 12])
@@ -217,8 +217,8 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     log(f"vision stage: held-out cell accuracy colour {after['colour']:.3f}, kind {after['kind']:.3f} "
         f"(cells with something in them); patch row {after['row']:.3f}, column {after['column']:.3f}, "
         f"gripper offset {after['gripper_offset']:.3f}"
-        + (f"; from every token: each shown colour and kind's offset {after['class_offset']:.3f}, absent ones "
-           f"{after['class_absent']:.3f}, gripper cell {after['gripper_cell']:.3f}" if settings.scene_summary else "")
+        + (f"; scene map recall {after['summary_recall']:.3f}, precision {after['summary_precision']:.3f}, "
+           f"gripper cell {after['gripper_cell']:.3f}" if settings.scene_summary else "")
         + f"; loss {losses[-1]:.3f}, {metrics['seconds']:.0f} s")
     out = dict(params)
     out.update({name: jax.device_get(trainable.get("towers", tower_params)[name]) for name in towers})

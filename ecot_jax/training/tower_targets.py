@@ -118,45 +118,26 @@ def render_frames(count: int, seed: int, image_size: int, grid: int, progress=No
     return np.stack(images), np.stack(colours), np.stack(kinds), np.stack(tool_points).astype(np.float32)
 
 
-def class_offsets(colours: np.ndarray, kinds: np.ndarray, per_side: int) -> np.ndarray:
-    """Cell classes uint8[N, G, G] (colour and kind) -> int32[N, P, M, 2]: for each patch (row-major)
-    and each colour class and kind class but "none" (M of them, colours first), how many patches
-    away the centre of that class's cells is along u (columns) and v (rows), shifted to class ids
-    0 .. 2 * per_side - 2 as in `gripper_offsets`, and ABSENT = 2 * per_side - 1 where the frame
-    has no cell of that class. The vision stage's `scene_summary` asks every patch token for all of
-    them, so any one token tells where each colour and kind is, as every token already tells where
-    the gripper is.
+def scene_map(colours: np.ndarray, kinds: np.ndarray, per_side: int) -> np.ndarray:
+    """Cell classes uint8[N, G, G] (colour and kind) -> the scene's map bool[N, M, per_side ** 2]:
+    for each colour class and each kind class but "none" (M of them, colours first), whether any
+    cell of that class lies in each patch (row-major). The vision stage's `scene_summary` asks every
+    patch token for this whole map, so any one token (or their mean) tells where each colour and
+    kind is.
 
     >>> colour = np.zeros((1, 4, 4), np.uint8); colour[0, 3, 0] = colour_class("red")
     >>> kind = np.zeros((1, 4, 4), np.uint8); kind[0, 3, 0] = kind_class("ball")
-    >>> offsets = class_offsets(colour, kind, per_side=2)         # the red ball is in patch (row 1, col 0)
-    >>> offsets.shape, offsets[0, :, colour_class("red") - 1].tolist()
-    ((1, 4, 12, 2), [[1, 2], [0, 2], [1, 1], [0, 1]])
-    >>> int(offsets[0, 0, colour_class("blue") - 1, 0]) == absent_offset(2)
-    True
+    >>> m = scene_map(colour, kind, per_side=2)
+    >>> m.shape, m[0, colour_class("red") - 1].tolist(), int(m.sum())
+    ((1, 12, 4), [False, False, True, False], 2)
     """
-    n, grid = colours.shape[0], colours.shape[1]
-    cell = grid // per_side
-    rows, columns = np.indices((per_side, per_side)).reshape(2, -1)
-    cell_v, cell_u = np.indices((grid, grid))
-    planes = [classes == value for classes, names in ((colours, COLOUR_CLASSES), (kinds, KIND_CLASSES))
-              for value in range(1, len(names))]
-    out = np.full((n, per_side * per_side, len(planes), 2), absent_offset(per_side), np.int32)
-    for m, plane in enumerate(planes):
-        count = plane.sum((1, 2))
-        present = count > 0
-        safe = np.maximum(count, 1)
-        centre_u = np.floor((plane * cell_u).sum((1, 2)) / safe / cell).astype(np.int32)  # [N] in patches
-        centre_v = np.floor((plane * cell_v).sum((1, 2)) / safe / cell).astype(np.int32)
-        du = centre_u[:, None] - columns[None, :] + per_side - 1
-        dv = centre_v[:, None] - rows[None, :] + per_side - 1
-        out[present, :, m, 0], out[present, :, m, 1] = du[present], dv[present]
-    return out
-
-
-def absent_offset(per_side: int) -> int:
-    """The `class_offsets` class id of a class the frame does not show."""
-    return 2 * per_side - 1
+    planes = []
+    for classes, names in ((colours, COLOUR_CLASSES), (kinds, KIND_CLASSES)):
+        one_hot = classes[:, None] == np.arange(1, len(names), dtype=classes.dtype)[None, :, None, None]
+        n, m, g, _ = one_hot.shape
+        c = g // per_side
+        planes.append(one_hot.reshape(n, m, per_side, c, per_side, c).any(axis=(3, 5)).reshape(n, m, per_side ** 2))
+    return np.concatenate(planes, axis=1)
 
 
 def patch_cells(classes: np.ndarray, patches_per_side: int) -> np.ndarray:
