@@ -161,3 +161,48 @@ def test_with_scene_summary_every_token_learns_the_scene_map(random_checkpoint_d
     assert tower_pretrain.settings_from_config(config.tower_pretrain) == settings
     assert tower_pretrain.pretrained_dir(random_checkpoint_dir, settings, "root") != \
         tower_pretrain.pretrained_dir(random_checkpoint_dir, SETTINGS, "root")
+
+
+def test_a_stop_request_ends_the_stage_within_a_step_and_caches_nothing(random_checkpoint_dir, tmp_path):
+    asked = []
+
+    def stop_on_third_ask():
+        asked.append(1)
+        return len(asked) >= 3
+
+    config = _config(random_checkpoint_dir, tmp_path, steps=SETTINGS.steps)
+    with pytest.raises(tower_pretrain.StageStopped, match=f"stopped at step 2 of {SETTINGS.steps}"):
+        tower_pretrain.ensure_pretrained_towers(config, should_stop=stop_on_third_ask)
+    assert len(asked) == 3
+    assert not (tmp_path / "checkpoints").exists() or not any((tmp_path / "checkpoints").iterdir())
+
+
+def test_a_sigterm_during_the_stage_exits_75_at_once(tmp_path):
+    """train.py, pre-empted while its vision stage runs: it exits EXIT_PREEMPTED within seconds
+    rather than finishing the stage past a pre-emption's grace period, and caches no stage."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    command = [sys.executable, str(root / "train.py"), f"--config={root / 'configs' / 'base_mini.py'}:tiny",
+               "--workdir=run", "--config.tower_pretrain.steps=1000000"]
+    process = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               env=dict(os.environ, PYTHONPATH=str(root)))
+    seen = b""
+    deadline = time.monotonic() + 600
+    while b"vision stage:" not in seen and process.poll() is None and time.monotonic() < deadline:
+        seen += os.read(process.stdout.fileno(), 4096)
+    assert b"vision stage:" in seen, seen[-2000:].decode(errors="replace")
+    signalled = time.monotonic()
+    process.send_signal(signal.SIGTERM)
+    rest, _ = process.communicate(timeout=120)
+    output = (seen + rest).decode(errors="replace")
+    assert process.returncode == 75, output[-2000:]
+    assert time.monotonic() - signalled < 60
+    assert "vision stage stopped at step" in output and "rerun the same command" in output
+    cached = tmp_path / "data" / "base_world_tiny" / "checkpoints"
+    assert not [p for p in cached.iterdir() if "-towers-" in p.name]

@@ -56,6 +56,10 @@ class StageSettings:
     scene_summary: bool = False
 
 
+class StageStopped(Exception):
+    """The stage was told to stop (a SIGTERM, by `should_stop`) before it finished; nothing was cached."""
+
+
 # --------------------------------------------------------------------------------- training
 def tower_tokens(model, images):
     """f32[B, P, D_dino + D_siglip]: the towers' patch tokens, as the projector receives them."""
@@ -66,10 +70,12 @@ def tower_tokens(model, images):
 
 
 def pretrain_towers(params: dict, model_config, settings: StageSettings, progress: bool = True,
-                    log=print) -> tuple[dict, dict]:
+                    log=print, should_stop=lambda: False) -> tuple[dict, dict]:
     """`(params with trained "dino"/"siglip", metrics)`; everything else in `params` is returned as is.
     `metrics`: the first and last logged loss and the held-out accuracy of each part of the head
-    (`accuracy` below) on renders the stage never trained on."""
+    (`accuracy` below) on renders the stage never trained on. Raises `StageStopped` at the first
+    step after `should_stop()` turns true (a pre-emption notice: minutes of stage are not worth
+    outliving its grace period; the stage is deterministic, so a rerun makes the same towers)."""
     import jax
     import jax.numpy as jnp
     import optax
@@ -203,6 +209,8 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     losses = []
     with tqdm(total=settings.steps, desc="vision stage", unit="step", disable=not progress) as bar:
         for index in range(settings.steps):
+            if should_stop():
+                raise StageStopped(f"vision stage stopped at step {index} of {settings.steps}")
             pick = rng.integers(0, settings.frames, settings.batch)
             targets = {"colour": colours[pick], "kind": kinds[pick], "offset": offsets[pick],
                        "summary": summary[pick], "gripper_cell": gripper_cell[pick]}
@@ -262,9 +270,10 @@ def settings_from_config(stage) -> StageSettings:
                          scene_summary=bool(stage.get("scene_summary", False)))
 
 
-def ensure_pretrained_towers(config):
+def ensure_pretrained_towers(config, should_stop=lambda: False):
     """`config` itself when `config.tower_pretrain.steps` is 0; else a copy whose init_checkpoint is
-    the init with its towers pretrained (made now if it is not cached), after printing one line."""
+    the init with its towers pretrained (made now if it is not cached), after printing one line.
+    `should_stop`: as in `pretrain_towers` (StageStopped, nothing cached)."""
     import copy
 
     import jax
@@ -286,7 +295,7 @@ def ensure_pretrained_towers(config):
                                f"(python -m ecot_jax.training.tower_pretrain --init={config.init_checkpoint} "
                                f"--out={out}) before a multi-process run")
         params, meta = load_checkpoint(config.init_checkpoint)
-        params, metrics = pretrain_towers(params, meta.model, settings)
+        params, metrics = pretrain_towers(params, meta.model, settings, should_stop=should_stop)
         write_checkpoint(out, params, meta, config.init_checkpoint, {"settings": dataclasses.asdict(settings), **metrics})
         how = "made now"
     print(f"init_checkpoint: {out} ({how}: {config.init_checkpoint} with its vision towers pretrained on the world's "

@@ -173,7 +173,13 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
     _check_workdir(config, workdir)
     prepare_inputs(config, config_name)
     config = generated_init.resolve_init_checkpoint(config)  # "generated:openvla" or a HF folder -> its import
-    config = tower_pretrain.ensure_pretrained_towers(config)  # tower_pretrain.steps > 0: the vision stage first
+    try:  # tower_pretrain.steps > 0: the vision stage first; a SIGTERM stops it within a step
+        config = tower_pretrain.ensure_pretrained_towers(config, should_stop=lambda: sigterm.raised)
+    except tower_pretrain.StageStopped as stopped:
+        print(f"{stopped}; rerun the same command to make it again and train", flush=True)
+        return _stopped_in_start_up(workdir)
+    if sigterm.raised:  # during the world's generation or the init's import
+        return _stopped_in_start_up(workdir)
     _check_workdir(config, workdir)  # the generated checkpoint's cached dir, now that it is known
     mesh = mesh_lib.mesh_from_config(config.mesh)
     vla_config = model_config(config)
