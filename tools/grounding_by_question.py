@@ -73,7 +73,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     from ecot_jax.data.sources import vlm_source
-    from ecot_jax.eval.offline.image_reliance import own_and_other_image
+    from ecot_jax.eval.offline.image_reliance import own_and_other_image, read_vlm_images
     from ecot_jax.inference.policy import load_generator
 
     vlm_json = Path(args.data_root) / "vlm" / "llava_synthetic.json"
@@ -82,14 +82,8 @@ def main(argv=None) -> int:
     generator, meta = load_generator(args.checkpoint, step=args.step, dtype="auto")
     batcher = meta.token_batcher(generator.tokenizer, meta.training_row_tokens or 512)
     source = vlm_source(str(vlm_json), str(vlm_json.parent / "images"))
-    wanted = {i for i, example in enumerate(source.examples) if example.image_path}
-    wanted = set(sorted(wanted)[:args.rows])
-    images = {}
-    for element in source.dataset(seed=0, train=False, image_size=generator.image_size).as_numpy_iterator():
-        if int(element["index"]) in wanted:
-            images[int(element["index"])] = element["image"]
-            if len(images) == len(wanted):
-                break
+    wanted = [i for i, example in enumerate(source.examples) if example.image_path][:args.rows]
+    images = read_vlm_images(source, wanted, generator.image_size)
     report = {"checkpoint": args.checkpoint, "step": meta.step, "rows": len(images), "kinds": {}}
     for kind, (conversations, pictures) in sorted(single_turns(source.examples, images).items()):
         if len(conversations) < 2:

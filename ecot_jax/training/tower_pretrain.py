@@ -212,8 +212,9 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
             if should_stop():
                 raise StageStopped(f"vision stage stopped at step {index} of {settings.steps}")
             pick = rng.integers(0, settings.frames, settings.batch)
-            targets = {"colour": colours[pick], "kind": kinds[pick], "offset": offsets[pick],
-                       "summary": summary[pick], "gripper_cell": gripper_cell[pick]}
+            targets = {"colour": colours[pick], "kind": kinds[pick], "offset": offsets[pick]}
+            if settings.scene_summary:
+                targets.update(summary=summary[pick], gripper_cell=gripper_cell[pick])
             trainable, opt_state, loss = step(trainable, opt_state, images[pick], targets)
             if index % 50 == 0 or index == settings.steps - 1:
                 losses.append(float(loss))

@@ -122,6 +122,22 @@ def image_reliance(generator, frames: Sequence, batcher, *, batch_size: int = 8)
     return {"frames": len(frames), **{metric: result[metric] for metric in METRICS}}
 
 
+def read_vlm_images(source, wanted: Sequence[int], image_size: int) -> dict[int, np.ndarray]:
+    """`{row index: uint8[S, S, 3]}` for the rows `wanted` of `source` (a `data.vlm.VLMSource`), read
+    and resized as training reads them; a row whose image cannot be read is an error naming it."""
+    images, wanted_set = {}, set(wanted)
+    # In file order, read as training reads them (a file that fails to decode is skipped there too).
+    for element in source.dataset(seed=0, train=False, image_size=image_size).as_numpy_iterator():
+        if int(element["index"]) in wanted_set:
+            images[int(element["index"])] = element["image"]
+            if len(images) == len(wanted_set):
+                break
+    missing = [source.examples[i].image_path for i in wanted if i not in images]
+    if missing:
+        raise ValueError(f"{source.json_path}: the images of {len(missing)} rows could not be read, e.g. {missing[0]}")
+    return images
+
+
 def vlm_image_reliance(generator, source, batcher, *, rows: int = 64, batch_size: int = 8) -> dict:
     """Teacher-forced accuracy and loss of the answer tokens of `source`'s first `rows` image rows
     (a `data.vlm.VLMSource`; images read as training reads them), with each row's own image and
@@ -134,16 +150,7 @@ def vlm_image_reliance(generator, source, batcher, *, rows: int = 64, batch_size
     wanted = [i for i, example in enumerate(source.examples) if example.image_path][:rows]
     if len(wanted) < 2:
         return {"rows": len(wanted)}
-    images, wanted_set = {}, set(wanted)
-    # In file order, read as training reads them (a file that fails to decode is skipped there too).
-    for element in source.dataset(seed=0, train=False, image_size=generator.image_size).as_numpy_iterator():
-        if int(element["index"]) in wanted_set:
-            images[int(element["index"])] = element["image"]
-            if len(images) == len(wanted):
-                break
-    missing = [source.examples[i].image_path for i in wanted if i not in images]
-    if missing:
-        raise ValueError(f"{source.json_path}: the images of {len(missing)} rows could not be read, e.g. {missing[0]}")
+    images = read_vlm_images(source, wanted, generator.image_size)
     batches = (batcher.vlm([list(source.examples[i].turns) for i in wanted[start:start + batch_size]])
                for start in range(0, len(wanted), batch_size))
     result = own_and_other_image(generator, batches, np.stack([images[i] for i in wanted]))
