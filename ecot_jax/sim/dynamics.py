@@ -18,7 +18,7 @@ dpitch, dyaw, gripper]`, the gripper absolute (> 0.5 opens, otherwise closes).
 >>> for _ in range(2):
 ...     events = advance(state, np.array([0, 0, 0, 0, 0, 0, 0.0]))   # close around the block
 >>> state.held, round(state.opening, 3), events
-(0, 0.533, ['grasped the red block'])
+(0, 0.6, ['grasped the red block'])
 >>> events = advance(state, np.array([0, 0, 0.05, 0, 0, 0, 0.0]))   # lift: it follows
 >>> round(state.objects[0].position[2], 3)
 0.05
@@ -31,7 +31,7 @@ import math
 
 import numpy as np
 
-from ecot_jax.sim.world import TABLE_X, TABLE_Y, TableObject
+from ecot_jax.sim.world import TABLE_X, TABLE_Y, TableObject, finger_gap, hold_opening
 
 # TCP limits (m): a little past the table's sides, so things can be carried off it.
 WORKSPACE_LIMITS = np.array([[0.10, 0.70], [-0.45, 0.45], [0.01, 0.35]])
@@ -49,16 +49,6 @@ FINGER_RADIUS = 0.006       # fingers as discs in the table plane (m)
 FINGER_DEPTH = 0.01         # fingertips reach this far below the TCP (m)
 OFF_TABLE = -1              # `support` of an object that fell off the table
 ON_TABLE = None             # `support` of an object resting on the table (or held)
-
-
-def finger_gap(opening: float) -> float:
-    """Distance between the inner finger faces (m) (same law as the renderer's gripper)."""
-    return 0.008 + 0.06 * float(np.clip(opening, 0.0, 1.0))
-
-
-def hold_opening(obj: TableObject) -> float:
-    """Opening at which the fingers touch `obj` (the inverse of `finger_gap`)."""
-    return (2 * obj.radius - 0.008) / 0.06
 
 
 def container_floor(container: TableObject) -> float:

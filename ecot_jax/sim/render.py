@@ -22,7 +22,7 @@ from typing import Sequence
 import numpy as np
 from PIL import Image, ImageDraw
 
-from ecot_jax.sim.world import COLOURS, TABLE_X, TABLE_Y, Camera, TableObject
+from ecot_jax.sim.world import COLOURS, TABLE_X, TABLE_Y, Camera, TableObject, finger_gap
 
 WALL_RGB = (196, 202, 210)
 TABLE_RGB = (178, 138, 96)
@@ -42,8 +42,8 @@ class GripperPose:
     opening: float
 
     def finger_gap(self) -> float:
-        """Distance between the inner finger faces (m); a 4 cm block is held at opening ~0.53."""
-        return 0.008 + 0.06 * float(np.clip(self.opening, 0.0, 1.0))
+        """Distance between the inner finger faces (m), the simulator's law (`world.finger_gap`)."""
+        return finger_gap(self.opening)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -32,9 +32,17 @@ COLOURS: dict[str, tuple[int, int, int]] = {
 PICKABLE_KINDS = ("block", "ball")
 CONTAINER_KINDS = ("bowl", "plate")
 
-# Half-extent in the table plane (m) of each kind; used for spacing and grasp heights.
-KIND_RADIUS = {"block": 0.02, "ball": 0.022, "bowl": 0.05, "plate": 0.055}
-KIND_HEIGHT = {"block": 0.04, "ball": 0.044, "bowl": 0.035, "plate": 0.01}
+# Half-extent in the table plane (m) of each kind; used for spacing and grasp heights. The
+# pickables are a 5.6 cm cube and a 6 cm ball (generator version 8; 4 and 4.4 cm before): at
+# the old sizes a trained base read them least of all the objects, in step with their pixels
+# (docs/results.md, "The world the base is trained for").
+KIND_RADIUS = {"block": 0.028, "ball": 0.03, "bowl": 0.05, "plate": 0.055}
+KIND_HEIGHT = {"block": 0.056, "ball": 0.06, "bowl": 0.035, "plate": 0.01}
+# The parallel gripper: the gap between the inner finger faces is FINGER_GAP_CLOSED +
+# FINGER_GAP_TRAVEL * opening (opening 1 = open), so the open fingers clear the 6 cm ball by
+# 1.2 cm on either side of the tool axis.
+FINGER_GAP_CLOSED = 0.008
+FINGER_GAP_TRAVEL = 0.08
 
 TABLE_X = (0.05, 0.75)
 TABLE_Y = (-0.40, 0.40)
@@ -86,6 +94,24 @@ class Scene:
         side = "left" if first.position[1] > second.position[1] else "right"
         return (f"There is {listing} on a wooden table. "
                 f"{first.phrase.capitalize()} is to the {side} of {second.phrase}.")
+
+
+def finger_gap(opening: float) -> float:
+    """Distance (m) between the inner finger faces at `opening` in [0, 1] (clipped).
+
+    >>> round(finger_gap(0.0), 3), round(finger_gap(1.0), 3)
+    (0.008, 0.088)
+    """
+    return FINGER_GAP_CLOSED + FINGER_GAP_TRAVEL * float(np.clip(opening, 0.0, 1.0))
+
+
+def hold_opening(obj: "TableObject") -> float:
+    """The opening at which the fingers touch `obj` (the inverse of `finger_gap`).
+
+    >>> round(hold_opening(TableObject("ball", "red", (0.3, 0.0, 0.0))), 3)
+    0.65
+    """
+    return (2 * obj.radius - FINGER_GAP_CLOSED) / FINGER_GAP_TRAVEL
 
 
 def _article(noun_phrase: str) -> str:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 MANIFEST = "manifest.json"
-GENERATOR_VERSION = 7         # bump whenever the generated content changes
+GENERATOR_VERSION = 8         # bump whenever the generated content changes
 EPISODES_PER_FILE = 3       # Bridge files hold several episodes: the join needs both keys
 DATASET_VERSIONS = {"bridge_orig": "1.0.0", "fractal20220817_data": "0.1.0", "taco_play": "0.1.0",
                     "bridge_noisy": "1.0.0", "bridge_dagger": "1.0.0"}

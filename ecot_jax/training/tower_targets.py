@@ -20,7 +20,8 @@ import numpy as np
 from ecot_jax.sim import cameras
 from ecot_jax.sim.render import GRIPPER_LABEL, GripperPose, render_view
 from ecot_jax.sim.tasks import training_scene
-from ecot_jax.sim.world import COLOURS, CONTAINER_KINDS, KIND_HEIGHT, PICKABLE_KINDS, WORKSPACE_X, WORKSPACE_Y
+from ecot_jax.sim.world import (COLOURS, CONTAINER_KINDS, KIND_HEIGHT, PICKABLE_KINDS, WORKSPACE_X,
+                                WORKSPACE_Y, hold_opening)
 
 COLOUR_CLASSES = ("none", "gripper") + tuple(COLOURS)
 KIND_CLASSES = ("none", "gripper") + PICKABLE_KINDS + CONTAINER_KINDS
@@ -61,7 +62,7 @@ def _gripper(rng: np.random.Generator, objects) -> tuple[GripperPose, list]:
         z = max(z, held.height / 2 + 0.002)
         objects = list(objects)
         objects[index] = held.moved_to((x, y, z - KIND_HEIGHT[held.kind] / 2))
-        opening = (2 * held.radius - 0.008) / 0.06
+        opening = hold_opening(held)
         return GripperPose((x, y, z), yaw, float(np.clip(opening, 0.0, 1.0))), objects
     return GripperPose((x, y, z), yaw, float(rng.uniform(0.0, 1.0))), list(objects)
 
