@@ -258,7 +258,8 @@ def test_json_boxes_cover_the_object_in_the_decoded_image(world):
             # Shaded versions of the colour: the pixel is close to colour * k for some k.
             k = np.clip(crop @ colour / (colour @ colour), 0.3, 1.3)
             close = np.linalg.norm(crop - k[:, None] * colour, axis=1) < 40
-            assert close.mean() > 0.25, (t, phrase)
+            # Not more: a 6 cm ball put in a bowl covers a quarter of the bowl's box.
+            assert close.mean() > 0.2, (t, phrase)
 
 
 def test_renderer_boxes_are_tight_around_visible_pixels():

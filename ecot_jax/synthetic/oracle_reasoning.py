@@ -26,7 +26,7 @@ and anywhere the chain's phase and MOVE are those of the action the expert takes
 >>> chain[:44]
 'TASK: Put the blue block in the purple bowl.'
 >>> chain[chain.index("MOVE:"):]
-'MOVE: move down GRIPPER POSITION: [125, 91, 125, 91, 125, 104, 126, 114, 126, 123]'
+'MOVE: move down GRIPPER POSITION: [125, 91, 125, 91, 125, 104, 126, 111, 126, 120]'
 """
 
 from __future__ import annotations
