@@ -29,3 +29,17 @@ def test_the_table_shows_the_replay_where_a_record_has_one(load_tool, tmp_path, 
     assert "replay (whole frames)" in lines[0] and "grounding" in lines[0]
     assert lines[1].startswith("1000") and " - " in lines[1] and "0/10" in lines[1]
     assert lines[2].startswith("2000") and "3/8 (0.912)" in lines[2]
+
+
+def test_a_step_with_no_checkpoint_is_refused_before_anything_runs(load_tool, tmp_path, capsys):
+    import pytest
+
+    tool = load_tool("base_progress")
+    run = tmp_path / "run"
+    (run / "4000").mkdir(parents=True)
+    (run / "12000").mkdir()
+    with pytest.raises(SystemExit):
+        tool.main(["--run", str(run), "--data_root", "unused", "--steps", "12000,10000"])
+    error = capsys.readouterr().err
+    assert "--steps 10000: no such checkpoint" in error and "[4000, 12000]" in error
+    assert not (run / "progress").exists() and not (run / "progress.jsonl").exists()

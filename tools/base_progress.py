@@ -104,7 +104,14 @@ def main(argv=None) -> int:
     if os.path.isfile(path):
         with open(path) as f:
             done = [json.loads(line) for line in f if line.strip()]
-    wanted = [int(s) for s in args.steps.split(",") if s] or checkpoint_steps(args.run)
+    available = checkpoint_steps(args.run) if os.path.isdir(args.run) else []
+    wanted = [int(s) for s in args.steps.split(",") if s] or available
+    evaluated = {record["step"] for record in done}
+    missing = [step for step in wanted if step not in available and step not in evaluated]
+    if missing:
+        # Checked before any evaluation: a run's older checkpoints rotate out (checkpoint.max_to_keep).
+        parser.error(f"--steps {','.join(map(str, missing))}: no such checkpoint in {args.run} (it has "
+                     f"{available or 'none'}; older ones are deleted as the run keeps its newest)")
     for step in wanted:
         if any(record["step"] == step for record in done):
             continue

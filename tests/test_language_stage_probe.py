@@ -1,0 +1,55 @@
+"""tools/language_stage_probe.py: the scene written as text sits right after BOS and is never a
+target; the answers are the targets `TokenBatcher.vlm` makes; a run trains the LLM only."""
+
+import doctest
+import json
+
+import numpy as np
+
+
+def test_scene_rows_put_the_scene_after_bos_and_keep_the_answers(load_tool, tiny_tokenizer_dir):
+    from ecot_jax.text.actions import ActionTokenizer
+    from ecot_jax.text.batches import TokenBatcher
+    from ecot_jax.text.tokenizer import load_tokenizer
+
+    tool = load_tool("language_stage_probe")
+    assert doctest.testmod(tool, verbose=False).failed == 0
+    rows = tool.scene_rows(6, seed=0)
+    assert all(text.startswith("Scene: ") and text.endswith(".") for text, _ in rows)
+    assert all(turns[0][0] == "human" and turns[-1][0] == "gpt" for _, turns in rows)
+    tokenizer = load_tokenizer(tiny_tokenizer_dir)
+    batcher = TokenBatcher(tokenizer, 512, "pure", ActionTokenizer.for_tokenizer(tokenizer))
+    spliced = tool.token_rows(batcher, tokenizer, rows, 512)
+    plain = batcher.vlm([turns for _, turns in rows])
+    for r, (text, _) in enumerate(rows):
+        scene = tokenizer(text, add_special_tokens=False)["input_ids"]
+        n = int(plain.token_mask[r].sum())
+        assert spliced["tokens"][r, 0] == tokenizer.bos_token_id
+        assert spliced["tokens"][r, 1:1 + len(scene)].tolist() == scene
+        assert spliced["tokens"][r, 1 + len(scene):len(scene) + n].tolist() == plain.tokens[r, 1:n].tolist()
+        assert not spliced["loss_mask"][r, :1 + len(scene)].any()
+        assert spliced["loss_mask"][r].sum() == plain.loss_mask[r].sum() > 0
+        assert spliced["token_mask"][r].sum() == n + len(scene)
+
+
+def test_a_run_trains_the_llm_and_keeps_the_rest(load_tool, random_checkpoint_dir, tiny_tokenizer_dir, tmp_path, capsys):
+    from ecot_jax.checkpoints import load_checkpoint
+
+    tool = load_tool("language_stage_probe")
+    out = tmp_path / "language_stage"
+    assert tool.main(["--init", str(random_checkpoint_dir), "--tokenizer", str(tiny_tokenizer_dir), "--out", str(out),
+                      "--rows", "410", "--steps", "2", "--batch", "4", "--max_len", "192"]) == 0
+    printed = capsys.readouterr().out
+    assert "step 2/2" in printed and "colour" in printed
+    before, _ = load_checkpoint(random_checkpoint_dir)
+    after, _ = load_checkpoint(out)
+    import jax
+
+    changed = jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.any(np.asarray(a) != np.asarray(b))),
+                                           before["llm"], after["llm"]))
+    assert any(changed)
+    for name in set(before) - {"llm"}:
+        assert all(jax.tree.leaves(jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)),
+                                                before[name], after[name]))), name
+    record = json.loads((out / "language_stage.json").read_text())
+    assert record["steps"] == 2 and "box" in record["kinds"]
