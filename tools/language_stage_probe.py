@@ -58,25 +58,13 @@ def scene_rows(count: int, seed: int) -> list[tuple[str, list[tuple[str, str]]]]
     """`count` (scene text, 1-3 turn conversation) pairs, drawn as `synthetic.vlm.scene_row` draws
     its image rows (the same scenes, gripper poses, camera and questions), without the JPEG."""
     from ecot_jax.sim.cameras import bridge_main_camera
-    from ecot_jax.sim.render import GRIPPER_LABEL, GripperPose, render_view, visible_boxes
-    from ecot_jax.sim.tasks import training_scene
-    from ecot_jax.synthetic.vlm import scene_questions
+    from ecot_jax.synthetic.vlm import draw_scene, render_truth, scene_questions
 
     rng = np.random.default_rng(seed)
     rows = []
     for _ in range(count):
-        scene = training_scene(rng)
-        gripper = None
-        if rng.uniform() < 0.7:
-            gripper = GripperPose((rng.uniform(0.26, 0.42), rng.uniform(-0.12, 0.12), rng.uniform(0.06, 0.16)),
-                                  float(rng.uniform(-0.4, 0.4)), float(rng.uniform(0.5, 1.0)))
-        camera = bridge_main_camera(rng)
-        view = render_view(camera, scene.objects, gripper, labels=True)
-        boxes = visible_boxes(view.labels, view.silhouette_area, scene.objects)
-        gripper_pixel = None
-        if gripper is not None and np.any(view.labels == GRIPPER_LABEL):
-            u, v = camera.project([gripper.position])[0]
-            gripper_pixel = (int(round(u)), int(round(v)))
+        scene, gripper = draw_scene(rng)
+        _, boxes, gripper_pixel = render_truth(bridge_main_camera(rng), scene, gripper)
         pairs = scene_questions(rng, scene, boxes, gripper_pixel)
         chosen = rng.choice(len(pairs), size=min(len(pairs), int(rng.integers(1, 4))), replace=False)
         turns = [turn for j in chosen for turn in (("human", pairs[j][0]), ("gpt", pairs[j][1]))]

@@ -70,19 +70,32 @@ def scene_questions(rng: np.random.Generator, scene: Scene, boxes: list[list],
     return pairs
 
 
-def scene_row(rng: np.random.Generator, index: int, camera: Camera, images_dir: str) -> dict:
-    """Render a fresh scene, save its JPEG and return a 1-3 turn conversation about it."""
+def draw_scene(rng: np.random.Generator) -> tuple[Scene, GripperPose | None]:
+    """A training scene and, 7 times in 10, a gripper pose somewhere over the workspace."""
     scene = training_scene(rng)
     gripper = None
     if rng.uniform() < 0.7:
         gripper = GripperPose((rng.uniform(0.26, 0.42), rng.uniform(-0.12, 0.12), rng.uniform(0.06, 0.16)),
                               float(rng.uniform(-0.4, 0.4)), float(rng.uniform(0.5, 1.0)))
+    return scene, gripper
+
+
+def render_truth(camera: Camera, scene: Scene, gripper: GripperPose | None):
+    """`(view, boxes, gripper_pixel)`: the render and what the questions are answered from (the
+    visible objects' boxes; the gripper's pixel, None when it is absent or out of view)."""
     view = render_view(camera, scene.objects, gripper, labels=True)
     boxes = visible_boxes(view.labels, view.silhouette_area, scene.objects)
     gripper_pixel = None
     if gripper is not None and np.any(view.labels == GRIPPER_LABEL):
         u, v = camera.project([gripper.position])[0]
         gripper_pixel = (int(round(u)), int(round(v)))
+    return view, boxes, gripper_pixel
+
+
+def scene_row(rng: np.random.Generator, index: int, camera: Camera, images_dir: str) -> dict:
+    """Render a fresh scene, save its JPEG and return a 1-3 turn conversation about it."""
+    scene, gripper = draw_scene(rng)
+    view, boxes, gripper_pixel = render_truth(camera, scene, gripper)
     pairs = scene_questions(rng, scene, boxes, gripper_pixel)
     chosen = rng.choice(len(pairs), size=min(len(pairs), int(rng.integers(1, 4))), replace=False)
     conversations = []
