@@ -58,16 +58,15 @@ def scene_rows(count: int, seed: int) -> list[tuple[str, list[tuple[str, str]]]]
     """`count` (scene text, 1-3 turn conversation) pairs, drawn as `synthetic.vlm.scene_row` draws
     its image rows (the same scenes, gripper poses, camera and questions), without the JPEG."""
     from ecot_jax.sim.cameras import bridge_main_camera
-    from ecot_jax.synthetic.vlm import draw_scene, render_truth, scene_questions
+    from ecot_jax.synthetic.vlm import choose_questions, draw_scene, render_truth, scene_questions
 
     rng = np.random.default_rng(seed)
     rows = []
     for _ in range(count):
         scene, gripper = draw_scene(rng)
         _, boxes, gripper_pixel = render_truth(bridge_main_camera(rng), scene, gripper)
-        pairs = scene_questions(rng, scene, boxes, gripper_pixel)
-        chosen = rng.choice(len(pairs), size=min(len(pairs), int(rng.integers(1, 4))), replace=False)
-        turns = [turn for j in chosen for turn in (("human", pairs[j][0]), ("gpt", pairs[j][1]))]
+        pairs = choose_questions(rng, scene_questions(rng, scene, boxes, gripper_pixel))
+        turns = [turn for question, answer in pairs for turn in (("human", question), ("gpt", answer))]
         rows.append((scene_text(boxes, gripper_pixel), turns))
     return rows
 

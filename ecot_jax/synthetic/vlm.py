@@ -92,15 +92,19 @@ def render_truth(camera: Camera, scene: Scene, gripper: GripperPose | None):
     return view, boxes, gripper_pixel
 
 
+def choose_questions(rng: np.random.Generator, pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    """1-3 of a scene's (question, answer) pairs, distinct, in a random order: one conversation."""
+    chosen = rng.choice(len(pairs), size=min(len(pairs), int(rng.integers(1, 4))), replace=False)
+    return [pairs[j] for j in chosen]
+
+
 def scene_row(rng: np.random.Generator, index: int, camera: Camera, images_dir: str) -> dict:
     """Render a fresh scene, save its JPEG and return a 1-3 turn conversation about it."""
     scene, gripper = draw_scene(rng)
     view, boxes, gripper_pixel = render_truth(camera, scene, gripper)
-    pairs = scene_questions(rng, scene, boxes, gripper_pixel)
-    chosen = rng.choice(len(pairs), size=min(len(pairs), int(rng.integers(1, 4))), replace=False)
     conversations = []
-    for k, pair_index in enumerate(chosen):
-        conversations += _turn(*pairs[pair_index], first=k == 0)
+    for k, pair in enumerate(choose_questions(rng, scene_questions(rng, scene, boxes, gripper_pixel))):
+        conversations += _turn(*pair, first=k == 0)
     name = f"scene_{index:06d}.jpg"
     Image.fromarray(view.image).save(os.path.join(images_dir, name), quality=95)
     return {"id": f"synthetic_{index:06d}", "image": name, "conversations": conversations}
