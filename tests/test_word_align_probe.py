@@ -9,19 +9,14 @@ import pytest
 
 
 @pytest.fixture(scope="module")
-def world_words_checkpoint(tmp_path_factory):
-    """A random test-size checkpoint whose tokenizer has the world's colour and kind words as single
-    tokens (as the synthetic world's own tokenizer has)."""
-    from ecot_jax.testing.random_checkpoint import example_norm_stats, save_random_checkpoint, small_vla_config
+def world_words_tokenizer(tmp_path_factory):
+    """A tokenizer with the world's colour and kind words as single tokens, as the synthetic world's own."""
     from ecot_jax.text.tokenizer import train_tiny_tokenizer
     from ecot_jax.training.tower_targets import COLOUR_CLASSES, KIND_CLASSES
 
-    words = ["table", "gripper", *COLOUR_CLASSES[2:], *KIND_CLASSES[2:]]
     texts = [f"the {colour} {kind} on the table near the gripper" for colour in COLOUR_CLASSES[2:]
-             for kind in KIND_CLASSES[2:]] * 40 + [" ".join(words)] * 40
-    root = tmp_path_factory.mktemp("word_align")
-    tokenizer = train_tiny_tokenizer(texts, root / "tokenizer")
-    return save_random_checkpoint(root / "random", small_vla_config(), tokenizer, example_norm_stats())
+             for kind in KIND_CLASSES[2:]] * 10
+    return train_tiny_tokenizer(texts, tmp_path_factory.mktemp("world_words") / "tokenizer")
 
 
 def test_word_ids_refuse_a_word_the_tokenizer_splits(load_tool, tiny_tokenizer):
@@ -45,17 +40,19 @@ def test_patch_targets_split_between_colour_and_kind_words(load_tool):
     assert weights[0, 1, 50] == 1.0
 
 
-def test_a_run_aligns_the_projector_and_keeps_the_rest(load_tool, world_words_checkpoint, tmp_path, capsys):
+def test_a_run_aligns_the_projector_and_keeps_the_rest(load_tool, random_checkpoint_dir, world_words_tokenizer, tmp_path,
+                                                       capsys):
     import jax
 
     from ecot_jax.checkpoints import load_checkpoint
 
     tool = load_tool("word_align_probe")
     out = tmp_path / "aligned"
-    assert tool.main(["--init", str(world_words_checkpoint), "--out", str(out), "--frames", "24", "--steps", "40",
+    assert tool.main(["--init", str(random_checkpoint_dir), "--tokenizer", str(world_words_tokenizer), "--out", str(out),
+                      "--frames", "12", "--steps", "30",
                       "--batch", "8", "--learning_rate", "3e-3", "--where_weight", "0.5"]) == 0
-    assert "step 40/40" in capsys.readouterr().out
-    before, _ = load_checkpoint(world_words_checkpoint)
+    assert "step 30/30" in capsys.readouterr().out
+    before, _ = load_checkpoint(random_checkpoint_dir)
     after, _ = load_checkpoint(out)
     changed = jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.any(np.asarray(a) != np.asarray(b))),
                                            before["projector"], after["projector"]))
@@ -68,4 +65,4 @@ def test_a_run_aligns_the_projector_and_keeps_the_rest(load_tool, world_words_ch
     assert record["after"]["where_loss"] < record["before"]["where_loss"]
     assert (out / "tokenizer").is_dir()
     with pytest.raises(SystemExit):
-        tool.main(["--init", str(world_words_checkpoint), "--out", str(out)])   # --out exists
+        tool.main(["--init", str(random_checkpoint_dir), "--out", str(out)])   # --out exists

@@ -113,6 +113,7 @@ def fresh_projector(model_config, features: np.ndarray, seed: int) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--init", required=True, help="an init checkpoint (e.g. the language stage's)")
+    parser.add_argument("--tokenizer", default=None, help="the tokenizer whose words the tokens take (default: the init's)")
     parser.add_argument("--out", required=True, help="where the init with the aligned projector goes (must not exist)")
     parser.add_argument("--frames", type=int, default=3000)
     parser.add_argument("--steps", type=int, default=1500,
@@ -144,7 +145,7 @@ def main(argv=None) -> int:
 
     params, meta = load_checkpoint(args.init)
     with Checkpointer(args.init) as source:
-        tokenizer = load_tokenizer(source.tokenizer_dir)
+        tokenizer = load_tokenizer(args.tokenizer or source.tokenizer_dir)
     cfg = meta.model.replace(dtype="float32")
     tower = cfg.dino or cfg.siglip
     size, per_side = tower.image_size, tower.image_size // tower.patch_size
