@@ -4,7 +4,6 @@ target; the answers are the targets `TokenBatcher.vlm` makes; a run trains the L
 import doctest
 import json
 
-import numpy as np
 
 
 def test_scene_rows_put_the_scene_after_bos_and_keep_the_answers(load_tool, tiny_tokenizer_dir):
@@ -34,6 +33,7 @@ def test_scene_rows_put_the_scene_after_bos_and_keep_the_answers(load_tool, tiny
 
 def test_a_run_trains_the_llm_and_keeps_the_rest(load_tool, random_checkpoint_dir, tiny_tokenizer_dir, tmp_path, capsys):
     from ecot_jax.checkpoints import load_checkpoint
+    from ecot_jax.testing.param_trees import changed_parts
 
     tool = load_tool("language_stage_probe")
     out = tmp_path / "language_stage"
@@ -43,13 +43,6 @@ def test_a_run_trains_the_llm_and_keeps_the_rest(load_tool, random_checkpoint_di
     assert "step 2/2" in printed and "colour" in printed
     before, _ = load_checkpoint(random_checkpoint_dir)
     after, _ = load_checkpoint(out)
-    import jax
-
-    changed = jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.any(np.asarray(a) != np.asarray(b))),
-                                           before["llm"], after["llm"]))
-    assert any(changed)
-    for name in set(before) - {"llm"}:
-        assert all(jax.tree.leaves(jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)),
-                                                before[name], after[name]))), name
+    assert changed_parts(before, after) == {"llm"}
     record = json.loads((out / "language_stage.json").read_text())
     assert record["steps"] == 2 and "box" in record["kinds"]

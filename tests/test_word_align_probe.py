@@ -42,9 +42,8 @@ def test_patch_targets_split_between_colour_and_kind_words(load_tool):
 
 def test_a_run_aligns_the_projector_and_keeps_the_rest(load_tool, random_checkpoint_dir, world_words_tokenizer, tmp_path,
                                                        capsys):
-    import jax
-
     from ecot_jax.checkpoints import load_checkpoint
+    from ecot_jax.testing.param_trees import changed_leaf_share, changed_parts
 
     tool = load_tool("word_align_probe")
     out = tmp_path / "aligned"
@@ -54,12 +53,8 @@ def test_a_run_aligns_the_projector_and_keeps_the_rest(load_tool, random_checkpo
     assert "step 30/30" in capsys.readouterr().out
     before, _ = load_checkpoint(random_checkpoint_dir)
     after, _ = load_checkpoint(out)
-    changed = jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.any(np.asarray(a) != np.asarray(b))),
-                                           before["projector"], after["projector"]))
-    assert all(changed)
-    for name in set(before) - {"projector"}:
-        assert all(jax.tree.leaves(jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)),
-                                                before[name], after[name]))), name
+    assert changed_parts(before, after) == {"projector"}
+    assert changed_leaf_share(before["projector"], after["projector"]) == 1.0
     record = json.loads((out / "word_align.json").read_text())
     assert record["after"]["word_loss"] < 0.5 * record["before"]["word_loss"]
     assert record["after"]["where_loss"] < record["before"]["where_loss"]
