@@ -3,8 +3,11 @@ synthetic world's robot mixture (its Bridge, fractal and taco analogues plus Bri
 recorded under action noise), co-trained 3:1 with the world's vision-language rows (boxes, gripper
 positions, colours, counts). No pretrained towers exist at this size, so a vision stage first
 pretrains them on the world's renders (`ecot_jax.training.tower_pretrain`); then they are kept
-frozen, as Prismatic keeps its backbone frozen. ECoT recipes fine-tune it, as ECoT fine-tunes
-OpenVLA-7B.
+frozen, as Prismatic keeps its backbone frozen. Before the robot data, a language stage trains the
+LLM on the world's scenes written as text, and a word align stage trains the projector to give each
+patch the LLM's words for what covers it (`ecot_jax.training.language_stage`, `.word_align`), as
+OpenVLA's LLM has read text and its projector is aligned before any robot data. ECoT recipes
+fine-tune it, as ECoT fine-tunes OpenVLA-7B.
 
     python train.py --config=configs/base_mini.py --workdir=runs/base_mini        # CPU-hours, resumable
     python train.py --config=configs/base_mini.py:tiny --workdir=runs/base_smoke  # the same path, minutes
@@ -12,8 +15,8 @@ OpenVLA-7B.
 
 The first run generates the world (`data/base_world`: 480 Bridge episodes and as many recovery
 episodes at noise 0.25 x the expert's step, 160 fractal and 160 taco episodes, 12,000
-vision-language rows) and the towers' vision stage (5 minutes, cached in the world's
-checkpoints/). Re-running the same --workdir resumes from its newest checkpoint.
+vision-language rows), then the towers' vision stage (5 minutes), the language stage (about 25
+minutes) and the word align stage (2 minutes), each cached in the world's checkpoints/. Re-running the same --workdir resumes from its newest checkpoint.
 """
 
 from ecot_jax.training import config_defaults
@@ -81,6 +84,13 @@ def get_config(variant: str = ""):
     # blind sideways (docs/results.md, "The mini-OpenVLA base").
     config.tower_pretrain.steps = 3000
     config.tower_pretrain.frames = 4000
+    # Then the LLM learns to find a named object in the scene written as text (the language stage),
+    # and the projector to put each patch into that LLM's own words for what covers it, keeping
+    # where the patch and the gripper are (the word align stage). Either alone reads no object off
+    # the image; both make the first `mini` model that does (docs/results.md, "The mini-OpenVLA base").
+    config.language_stage.steps = 1200
+    config.word_align.steps = 1500
+    config.word_align.where_weight = 1.0
     if variant == "tiny":
         # The same path on a small world of its own, for a smoke run and the tests.
         data.root = "data/base_world_tiny"
@@ -100,4 +110,9 @@ def get_config(variant: str = ""):
         config.final_closed_loop.max_steps = 5
         config.tower_pretrain.steps = 20
         config.tower_pretrain.frames = 64
+        config.language_stage.steps = 5
+        config.language_stage.rows = 440
+        config.language_stage.batch = 4
+        config.word_align.steps = 5
+        config.word_align.frames = 16
     return config

@@ -32,6 +32,18 @@ def tiny_tokenizer(tiny_tokenizer_dir):
 
 
 @pytest.fixture(scope="session")
+def world_words_tokenizer(tmp_path_factory):
+    """A tokenizer with the world's colour and kind words as single tokens, as the synthetic world's
+    own (the word align stage aims each patch at one token per word)."""
+    from ecot_jax.text.tokenizer import train_tiny_tokenizer
+    from ecot_jax.training.tower_targets import COLOUR_CLASSES, KIND_CLASSES
+
+    texts = [f"the {colour} {kind} on the table near the gripper" for colour in COLOUR_CLASSES[2:]
+             for kind in KIND_CLASSES[2:]] * 10
+    return train_tiny_tokenizer(texts, tmp_path_factory.mktemp("world_words") / "tokenizer")
+
+
+@pytest.fixture(scope="session")
 def random_checkpoint_dir(tmp_path_factory, tiny_tokenizer_dir):
     """A random-weight checkpoint of the small test model (lm_head sharpened so greedy decoding is
     far from float ties; its chains and actions are garbage), built once per session."""

@@ -27,25 +27,7 @@ from ecot_jax import quiet  # noqa: E402
 
 quiet.configure(quiet.verbose_requested(sys.argv))  # before TensorFlow loads
 
-# (kind, a phrase only that kind's questions hold), in the synthetic world's wording (ecot_jax.synthetic.vlm).
-KINDS = (("count", "how many"), ("colour", "what colour"), ("side", "to the left or to the right"),
-         ("box", "bounding box"), ("gripper", "robot gripper"), ("describe", "describe the scene"))
-
-
-def question_kind(question: str) -> str:
-    """What a question asks, by its wording; a colour question also names the kind it asks about
-    (a ball covers a quarter of a bowl's pixels):
-
-    >>> question_kind("What colour is the ball?"), question_kind("Give the bounding box of the red ball.")
-    ('colour:ball', 'box')
-    >>> question_kind("What is this?")
-    'other'
-    """
-    lowered = question.lower()
-    kind = next((kind for kind, phrase in KINDS if phrase in lowered), "other")
-    if kind == "colour":
-        kind += ":" + lowered.rstrip("?").split()[-1]
-    return kind
+from ecot_jax.synthetic.vlm import question_kind  # noqa: E402  (the world's wording; the tests reach it here too)
 
 
 def single_turns(examples, images: dict[int, np.ndarray]) -> dict[str, tuple[list, list]]:

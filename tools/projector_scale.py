@@ -91,7 +91,7 @@ def rescaled_copy(checkpoint: str, factor: float, out: str) -> str:
     import jax
 
     from ecot_jax.checkpoints import load_checkpoint
-    from ecot_jax.training.tower_pretrain import write_checkpoint
+    from ecot_jax.training.stage_cache import write_checkpoint
 
     directory, _, step = checkpoint.partition("@")
     params, meta = load_checkpoint(directory, int(step) if step else None)

@@ -1,34 +1,24 @@
-"""Do image tokens that read like words let the LLM look objects up in the image? An align stage
-that trains the projector alone to turn each patch into the LLM's own embedding of the words that
-name what covers it.
+"""The word align stage (`ecot_jax.training.word_align`) on one init checkpoint, outside a config:
+the projector alone trained to turn each patch into the LLM's embedding of the words naming what
+covers it.
 
-    python tools/word_align_probe.py --init runs/language_stage --out runs/word_align --steps 1500
+    python tools/word_align_probe.py --init runs/language_stage --out runs/word_align --steps 1500 [--where_weight 1]
+    python tools/word_align_probe.py --init runs/language_stage --out runs/fresh_projector --steps 0   # the control
 
-The language stage (`tools/language_stage_probe.py`) teaches the LLM to find "the ball" in a scene
-written as text: its question's token meets the scene's `ball` token. An image token has no such
-handle; its projection of "a ball is here" is a direction of its own, which the LLM's attention
-would first have to learn to match. Here the towers and the LLM stay frozen and the projector
-learns, on the vision stage's renders (`training.tower_targets.render_frames`), to map each patch to
-
-    mean over the patch's occupied 7-px cells of (E[colour word] + E[kind word]) / 2
-
-(`E`: the LLM's input embeddings; the gripper's cells give E["gripper"], a patch with nothing on it
-E["table"]). So a patch the purple ball covers enters the LLM as half "purple", half "ball". It
-prints the held-out share of occupied patches whose nearest colour word and nearest kind word
-(by dot product with the token) are the patch's majority colour and kind, and writes the init with
-its projector replaced, for `train.py --config.init_checkpoint=OUT --config.tower_pretrain.steps=0`
-and `tools/grounding_by_question.py --checkpoint OUT`.
+It prints the held-out share of object patches whose nearest colour and kind words are right (and,
+with --where_weight, how often each token's patch row, column and gripper offset read right), and
+writes the init with its projector replaced, for `train.py --config.init_checkpoint=OUT
+--config.tower_pretrain.steps=0` and `tools/grounding_by_question.py --checkpoint OUT`. With
+`--steps 0` it writes the fresh (or the init's) projector untrained, the control for the alignment.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
-import time
 from pathlib import Path
-
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -37,219 +27,38 @@ from ecot_jax import quiet  # noqa: E402
 
 quiet.configure(quiet.verbose_requested(sys.argv))  # before TensorFlow loads
 
-BACKGROUND_WORD = "table"
-
-
-def word_ids(tokenizer, words) -> np.ndarray:
-    """int32[len(words)]: each word's one token id (with the leading-space marker, as in a sentence).
-    Raises ValueError naming a word the tokenizer splits: it has no single embedding to aim at."""
-    ids = []
-    for word in words:
-        pieces = tokenizer(" " + word, add_special_tokens=False)["input_ids"]
-        if len(pieces) != 1:
-            raise ValueError(f"word {word!r} is {len(pieces)} tokens in this tokenizer "
-                             f"({tokenizer.convert_ids_to_tokens(pieces)}); the align stage needs one token per word")
-        ids.append(pieces[0])
-    return np.asarray(ids, np.int32)
-
-
-def patch_word_weights(colour_cells: np.ndarray, kind_cells: np.ndarray, colour_words: np.ndarray,
-                       kind_words: np.ndarray, background_word: int, vocab: int) -> np.ndarray:
-    """Cell classes int[N, P, C] (`tower_targets.patch_cells`, class 0 = nothing) -> f32[N, P, vocab]:
-    each patch's target as weights over the vocabulary (target embedding = weights @ E). Each
-    occupied cell gives half its weight to its colour word and half to its kind word; a patch with
-    no occupied cell is all `background_word`.
-
-    >>> colour = np.array([[[2, 0]]]); kind = np.array([[[3, 0]]])   # one patch, two cells, one occupied
-    >>> w = patch_word_weights(colour, kind, np.arange(8), np.arange(10, 16), background_word=20, vocab=21)
-    >>> w[0, 0, [2, 13, 20]].tolist()
-    [0.5, 0.5, 0.0]
-    """
-    occupied = (colour_cells > 0) | (kind_cells > 0)                        # [N, P, C]
-    weights = np.zeros(colour_cells.shape[:2] + (vocab,), np.float32)
-    count = np.maximum(occupied.sum(-1, keepdims=True), 1)                   # [N, P, 1]
-    n, p = np.indices(colour_cells.shape[:2])
-    for cell in range(colour_cells.shape[-1]):
-        share = (occupied[..., cell] / count[..., 0] / 2).astype(np.float32)
-        np.add.at(weights, (n, p, colour_words[colour_cells[..., cell]]), share)
-        np.add.at(weights, (n, p, kind_words[kind_cells[..., cell]]), share)
-    empty = ~occupied.any(-1)
-    weights[empty] = 0.0
-    weights[empty, background_word] = 1.0
-    return weights
-
-
-def majority(classes: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """int[..., C] cell classes and bool[..., C] -> int[...]: the most common class among the masked
-    cells (ties to the lower class; 0 where none is masked).
-
-    >>> majority(np.array([[3, 5, 5, 2]]), np.array([[True, True, True, False]])).tolist()
-    [5]
-    """
-    one_hot = (classes[..., None] == np.arange(int(classes.max()) + 1)) & mask[..., None]
-    counts = one_hot.sum(-2)
-    counts[..., 0] = 0
-    return np.where(counts.max(-1) > 0, counts.argmax(-1), 0)
-
-
-def fresh_projector(model_config, features: np.ndarray, seed: int) -> dict:
-    """A new projector for `features` f32[B, P, Dv]: Flax's init with its first layer divided by the
-    features' rms (the towers' tokens are ~100 in norm) and its last by sqrt(width), so its tokens
-    start near the embeddings' unit norm. From the init's own projector (tokens 43x the embeddings'
-    norm) Adam did not reach the words in 1,500 steps: held-out colour-word accuracy 0.18 against
-    0.95 from this one (1,000 frames, the probe world)."""
-    import jax
-
-    from ecot_jax.models.projector import Projector
-
-    projector = Projector(model_config.llm.width, fused=len(model_config.towers) == 2)
-    fresh = jax.device_get(projector.init(jax.random.PRNGKey(seed), features)["params"])
-    last = sorted(fresh)[-1]
-    fresh["fc1"]["kernel"] = fresh["fc1"]["kernel"] / float(np.sqrt(np.mean(features ** 2)))
-    fresh[last]["kernel"] = fresh[last]["kernel"] / float(np.sqrt(fresh[last]["kernel"].shape[0]))
-    return fresh
-
 
 def main(argv=None) -> int:
+    from ecot_jax.training.word_align import AlignSettings
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--init", required=True, help="an init checkpoint (e.g. the language stage's)")
     parser.add_argument("--tokenizer", default=None, help="the tokenizer whose words the tokens take (default: the init's)")
     parser.add_argument("--out", required=True, help="where the init with the aligned projector goes (must not exist)")
-    parser.add_argument("--frames", type=int, default=3000)
-    parser.add_argument("--steps", type=int, default=1500,
-                        help="0: write the init's (or the fresh) projector untrained, a control for the alignment")
-    parser.add_argument("--batch", type=int, default=32)
-    parser.add_argument("--learning_rate", type=float, default=1e-3)
-    parser.add_argument("--seed", type=int, default=3)
-    parser.add_argument("--where_weight", type=float, default=0.0,
-                        help="weight of keeping where each patch is and where the gripper is from it readable "
-                             "off the projected tokens (a linear head, as the vision stage's); 0: words only")
-    parser.add_argument("--fresh_projector", type=lambda v: v.lower() in ("1", "true", "yes"), default=True,
-                        help="start from a new projector scaled to the towers' features (default true); false: "
-                             "train on the init's own")
+    for field in dataclasses.fields(AlignSettings):
+        parser.add_argument(f"--{field.name}", type=(lambda v: v.lower() in ("1", "true", "yes")) if field.type in ("bool", bool)
+                            else type(field.default), default=field.default)
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args(argv)
     if Path(args.out).exists():
         parser.error(f"--out {args.out} exists; pick a new directory")
 
-    import jax
-    import jax.numpy as jnp
-    import optax
-
     from ecot_jax.checkpoints import Checkpointer, load_checkpoint
-    from ecot_jax.models.vla import VLA
     from ecot_jax.text.tokenizer import load_tokenizer
-    from ecot_jax.training.tower_pretrain import tower_tokens, write_checkpoint
-    from ecot_jax.training.tower_targets import (CELL_PIXELS, COLOUR_CLASSES, KIND_CLASSES, gripper_offsets,
-                                                 patch_cells, render_frames)
+    from ecot_jax.training.stage_cache import write_checkpoint
+    from ecot_jax.training.word_align import align_projector
 
+    settings = AlignSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(AlignSettings)})
     params, meta = load_checkpoint(args.init)
     with Checkpointer(args.init) as source:
         tokenizer = load_tokenizer(args.tokenizer or source.tokenizer_dir)
-    cfg = meta.model.replace(dtype="float32")
-    tower = cfg.dino or cfg.siglip
-    size, per_side = tower.image_size, tower.image_size // tower.patch_size
-    # Class 0 ("none") maps to the background word; the cells it marks carry no weight anyway.
-    colour_words = word_ids(tokenizer, [BACKGROUND_WORD, "gripper"] + list(COLOUR_CLASSES[2:]))
-    kind_words = word_ids(tokenizer, [BACKGROUND_WORD, "gripper"] + list(KIND_CLASSES[2:]))
-    background = int(word_ids(tokenizer, [BACKGROUND_WORD])[0])
-
-    held_out = max(min(256, args.frames), args.frames // 10)
-    began = time.perf_counter()
-    images, colours, kinds, tool_points = render_frames(args.frames + held_out, args.seed, size, size // CELL_PIXELS)
-    colours, kinds = patch_cells(colours, per_side), patch_cells(kinds, per_side)
-    # Where each patch is and where the gripper is from it, as the vision stage's head reads them
-    # off the towers' tokens (`where` below keeps them readable off the projected tokens too).
-    where = np.concatenate([np.broadcast_to(np.indices((per_side, per_side)).reshape(2, -1).T[None], (len(images), per_side ** 2, 2)),
-                            gripper_offsets(tool_points, tower.patch_size, per_side)], -1).astype(np.int32)  # [N, P, 4]
-    where_classes = (per_side, per_side, 2 * per_side - 1, 2 * per_side - 1)    # row, column, offset u, offset v
-    model = VLA(cfg)
-    features = jax.jit(lambda p, x: model.apply({"params": p}, x, method=tower_tokens))
-    tokens_in = np.concatenate([np.asarray(features(params, images[i:i + 64])) for i in range(0, len(images), 64)])
-    embeddings = np.asarray(params["llm"]["embed_tokens"]["embedding"], np.float32)   # [V, D]
-    vocab = embeddings.shape[0]
-    print(f"{len(images)} frames rendered and through the towers in {time.perf_counter() - began:.0f} s; "
-          f"embedding norm (median) {np.median(np.linalg.norm(embeddings, axis=1)):.2f}", flush=True)
-
-    def targets_of(index):
-        return patch_word_weights(colours[index], kinds[index], colour_words, kind_words, background, vocab) @ embeddings
-
-    project = lambda projector, x: model.apply({"params": {**params, "projector": projector}}, x,  # noqa: E731
-                                               method=lambda m, f: m.projector(f))
-    scale = float(np.mean(np.sum(embeddings ** 2, -1)))
-
-    bounds = np.cumsum((0,) + where_classes)
-
-    def where_logits(train, tokens):
-        out = tokens @ train["where"]["kernel"] + train["where"]["bias"]
-        return [out[..., bounds[i]:bounds[i + 1]] for i in range(len(where_classes))]
-
-    def losses(train, x, target, where_target):
-        tokens = project(train["projector"], x)
-        word = jnp.mean(jnp.sum((tokens - target) ** 2, -1)) / scale
-        ce = optax.softmax_cross_entropy_with_integer_labels
-        place = sum(ce(logits, where_target[..., i]).mean() for i, logits in enumerate(where_logits(train, tokens)))
-        return word, place / len(where_classes)
-
-    def loss_fn(train, x, target, where_target):
-        word, place = losses(train, x, target, where_target)
-        return word + args.where_weight * place
-
-    warmup = min(100, args.steps // 10 + 1)
-    schedule = optax.warmup_cosine_decay_schedule(0.0, args.learning_rate, warmup, max(args.steps, warmup + 1))
-    optimizer = optax.adamw(schedule, weight_decay=1e-4)
-    width = cfg.llm.width
-    train = {"projector": fresh_projector(cfg, tokens_in[:64], args.seed) if args.fresh_projector else params["projector"],
-             "where": {"kernel": np.random.default_rng(args.seed).normal(0, width ** -0.5, (width, int(bounds[-1])))
-                       .astype(np.float32), "bias": np.zeros(int(bounds[-1]), np.float32)}}
-    opt_state = optimizer.init(train)
-
-    @jax.jit
-    def step(train, opt_state, x, target, where_target):
-        loss, grads = jax.value_and_grad(loss_fn)(train, x, target, where_target)
-        updates, opt_state = optimizer.update(grads, opt_state, train)
-        return optax.apply_updates(train, updates), opt_state, loss
-
-    held = np.arange(args.frames, args.frames + held_out)
-
-    def held_out_report(train) -> dict:
-        """Held out: the losses, the share of object patches whose nearest colour and kind words are
-        right, and how often row, column and the gripper's offset (both axes) read right."""
-        tokens = jax.jit(project)(train["projector"], tokens_in[held])             # [H, P, D]
-        out = np.asarray(tokens)
-        colour_scores = out @ embeddings[colour_words[2:]].T                      # object colours only
-        kind_scores = out @ embeddings[kind_words[2:]].T
-        occupied = (colours[held] > 1) & (kinds[held] > 1)                        # object cells, not the gripper
-        has_object = occupied.any(-1)                                              # [H, P]
-        colour_major, kind_major = majority(colours[held], occupied), majority(kinds[held], occupied)
-        word, place = losses(train, tokens_in[held], targets_of(held), where[held])
-        guess = np.stack([np.asarray(logits.argmax(-1)) for logits in where_logits(train, tokens)], -1)
-        right = guess == where[held]
-        return {"word_loss": float(word), "where_loss": float(place), "object_patches": int(has_object.sum()),
-                "colour_word_accuracy": float((colour_scores.argmax(-1) + 2 == colour_major)[has_object].mean()),
-                "kind_word_accuracy": float((kind_scores.argmax(-1) + 2 == kind_major)[has_object].mean()),
-                "row": float(right[..., 0].mean()), "column": float(right[..., 1].mean()),
-                "gripper_offset": float((right[..., 2] & right[..., 3]).mean())}
-
-    before = held_out_report(train)
-    print(f"before: {before}", flush=True)
-    rng = np.random.default_rng([args.seed, 5])
-    began = time.perf_counter()
-    for index in range(args.steps):
-        pick = rng.integers(0, args.frames, args.batch)
-        train, opt_state, loss = step(train, opt_state, tokens_in[pick], targets_of(pick), where[pick])
-        if index % 250 == 0 or index == args.steps - 1:
-            rate = (index + 1) / (time.perf_counter() - began)
-            print(f"step {index + 1}/{args.steps}: loss {float(loss):.4f}; {rate:.1f} steps/s, "
-                  f"ETA {(args.steps - index - 1) / rate / 60:.1f} min", flush=True)
-    after = held_out_report(train)
-    print(f"after: {after}", flush=True)
-    write_checkpoint(args.out, {**params, "projector": jax.device_get(train["projector"])}, meta, args.init,
-                     {"word_align": vars(args), "before": before, "after": after}, record="word_align.json")
-    what = "aligned to the LLM's words" if args.steps else "untrained (the control)"
+    params, report = align_projector(params, meta, tokenizer, settings)
+    write_checkpoint(args.out, params, meta, args.init, {"settings": dataclasses.asdict(settings), **report},
+                     record="word_align.json")
+    what = "aligned to the LLM's words" if settings.steps else "untrained (the control)"
     print(f"wrote {args.out}: {args.init} with its projector {what}; train on with "
           f"--config.init_checkpoint={args.out} --config.tower_pretrain.steps=0")
-    print(json.dumps(after))
+    print(json.dumps(report["after"]))
     return 0
 
 

@@ -36,6 +36,27 @@ _TEXT_ONLY = [
 ]
 
 
+# (kind, a phrase only that kind's questions hold), in the wording of `scene_questions`.
+KINDS = (("count", "how many"), ("colour", "what colour"), ("side", "to the left or to the right"),
+         ("box", "bounding box"), ("gripper", "robot gripper"), ("describe", "describe the scene"))
+
+
+def question_kind(question: str) -> str:
+    """What a question asks, by its wording; a colour question also names the kind it asks about
+    (a ball covers a quarter of a bowl's pixels):
+
+    >>> question_kind("What colour is the ball?"), question_kind("Give the bounding box of the red ball.")
+    ('colour:ball', 'box')
+    >>> question_kind("What is this?")
+    'other'
+    """
+    lowered = question.lower()
+    kind = next((kind for kind, phrase in KINDS if phrase in lowered), "other")
+    if kind == "colour":
+        kind += ":" + lowered.rstrip("?").split()[-1]
+    return kind
+
+
 def _turn(human: str, gpt: str, first: bool) -> list[dict]:
     return [{"from": "human", "value": ("<image>\n" + human) if first else human},
             {"from": "gpt", "value": gpt}]

@@ -178,6 +178,21 @@ def _problems(config: ml_collections.ConfigDict) -> list[str]:
     integer("tower_pretrain.seed", 0, "the vision stage's render and sampling seed")
     stage_lr = _get(config, "tower_pretrain.learning_rate")
     need(isinstance(stage_lr, (int, float)) and stage_lr > 0, "tower_pretrain.learning_rate", "must be > 0")
+    integer("language_stage.steps", 0, "language-stage steps; 0 = none")
+    integer("language_stage.rows", 401, "scenes written as text for the language stage (400 are held out)")
+    integer("language_stage.batch", 1, "rows per language-stage step")
+    integer("language_stage.max_len", 16, "tokens per language-stage row")
+    integer("language_stage.seed", 0, "the language stage's scene and sampling seed")
+    integer("word_align.steps", 0, "word-align steps; 0 = none")
+    integer("word_align.frames", 1, "frames rendered for the word align stage")
+    integer("word_align.batch", 1, "rendered frames per word-align step")
+    integer("word_align.seed", 0, "the word align stage's render and init seed")
+    for name in ("language_stage.learning_rate", "word_align.learning_rate"):
+        value = _get(config, name)
+        need(isinstance(value, (int, float)) and value > 0, name, "must be > 0")
+    weight = _get(config, "word_align.where_weight")
+    need(isinstance(weight, (int, float)) and weight >= 0, "word_align.where_weight",
+         "must be >= 0 (0: the tokens carry the words only)")
     fraction = _get(config, "data.robot_fraction")
     need(isinstance(fraction, (int, float)) and 0 < fraction <= 1, "data.robot_fraction",
          "must be in (0, 1]: the robot share of every batch (0.75 = robot : vision-language 3:1; "

@@ -25,13 +25,12 @@ key of the init and the stage's settings, and reused after.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
+from ecot_jax.training.stage_cache import StageStopped, cached_stage, stage_dir, write_checkpoint  # noqa: F401 (re-exported)
 from ecot_jax.training.tower_targets import (CELL_PIXELS, COLOUR_CLASSES, KIND_CLASSES, gripper_offsets,
                                              patch_cells, render_frames, scene_map)
 
@@ -54,10 +53,6 @@ class StageSettings:
     # patches each colour and kind covers, and the gripper's cell), so the LLM can read where the
     # named object is from any token instead of first learning to find its patch.
     scene_summary: bool = False
-
-
-class StageStopped(Exception):
-    """The stage was told to stop (a SIGTERM, by `should_stop`) before it finished; nothing was cached."""
 
 
 # --------------------------------------------------------------------------------- training
@@ -235,33 +230,9 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
 
 
 # ------------------------------------------------------------------------------ the checkpoint
-def write_checkpoint(out_dir: str | Path, params: dict, meta, init_dir: str | Path, metrics: dict,
-                     record: str = "tower_pretrain.json") -> Path:
-    """The init checkpoint at `init_dir` with `params` (its towers pretrained): its `meta`, tokenizer
-    and extras, plus `record` holding `metrics` (the stage's settings and held-out accuracy). Atomic."""
-    from ecot_jax.checkpoints import Checkpointer
-    from ecot_jax.fileio import atomic_directory
-
-    with Checkpointer(init_dir) as source:
-        tokenizer, extras = source.tokenizer_dir, source.load_extras()
-    out_dir = Path(out_dir)
-    with atomic_directory(out_dir) as partial:
-        with Checkpointer(partial) as ckpt:
-            ckpt.save(0, params, meta, force=True)
-            ckpt.wait()
-            if tokenizer.is_dir():
-                ckpt.save_tokenizer(tokenizer)
-            if extras:
-                ckpt.save_extras(extras)
-        (Path(partial) / record).write_text(json.dumps(metrics, indent=1) + "\n")
-    return out_dir
-
-
 def pretrained_dir(init_dir: str | Path, settings: StageSettings, data_root: str | Path) -> Path:
     """`DATA_ROOT/checkpoints/INIT-towers-KEY`: KEY hashes the init's name, the stage's settings and VERSION."""
-    identity = {"init": Path(init_dir).resolve().name, "settings": dataclasses.asdict(settings), "version": VERSION}
-    key = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:10]
-    return Path(data_root) / "checkpoints" / f"{Path(init_dir).resolve().name}-towers-{key}"
+    return stage_dir(init_dir, "towers", settings, VERSION, data_root)
 
 
 def settings_from_config(stage) -> StageSettings:
@@ -275,36 +246,15 @@ def ensure_pretrained_towers(config, should_stop=lambda: False):
     """`config` itself when `config.tower_pretrain.steps` is 0; else a copy whose init_checkpoint is
     the init with its towers pretrained (made now if it is not cached), after printing one line.
     `should_stop`: as in `pretrain_towers` (StageStopped, nothing cached)."""
-    import copy
-
-    import jax
-
-    from ecot_jax.checkpoints import load_checkpoint
-
     stage = config.get("tower_pretrain")
     if stage is None or int(stage.steps) <= 0:
         return config
-    if not config.init_checkpoint:
-        raise ValueError("config.tower_pretrain.steps > 0 pretrains the towers of config.init_checkpoint, which is ''; "
-                         "set an init checkpoint (e.g. generated:openvla) or tower_pretrain.steps=0")
     settings = settings_from_config(stage)
-    out = pretrained_dir(config.init_checkpoint, settings, config.data.root)
-    how = "cached"
-    if not out.is_dir():
-        if jax.process_count() > 1:
-            raise RuntimeError(f"tower_pretrain: {out} is missing; make it once on one process "
-                               f"(python -m ecot_jax.training.tower_pretrain --init={config.init_checkpoint} "
-                               f"--out={out}) before a multi-process run")
-        params, meta = load_checkpoint(config.init_checkpoint)
-        params, metrics = pretrain_towers(params, meta.model, settings, should_stop=should_stop)
-        write_checkpoint(out, params, meta, config.init_checkpoint, {"settings": dataclasses.asdict(settings), **metrics})
-        how = "made now"
-    print(f"init_checkpoint: {out} ({how}: {config.init_checkpoint} with its vision towers pretrained on the world's "
-          f"renders for {settings.steps} steps, ecot_jax.training.tower_pretrain)", flush=True)
-    resolved = copy.deepcopy(config)
-    resolved.init_checkpoint_source = f"{config.init_checkpoint_source}; towers pretrained ({out.name})"
-    resolved.init_checkpoint = str(out)
-    return resolved
+    return cached_stage(config, "towers", settings, VERSION,
+                        lambda params, meta: pretrain_towers(params, meta.model, settings, should_stop=should_stop),
+                        record="tower_pretrain.json",
+                        what=f"its vision towers pretrained on the world's renders for {settings.steps} steps, "
+                             f"ecot_jax.training.tower_pretrain")
 
 
 def main(argv=None) -> int:

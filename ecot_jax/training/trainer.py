@@ -51,7 +51,8 @@ from ecot_jax.models.configs import VLAConfig, get_model_config
 from ecot_jax.models.vla import VLA
 from ecot_jax.training import config_defaults, flops, mesh as mesh_lib, optimizer as optimizer_lib
 from ecot_jax.training import config_validation, data_stream, generated_init, resume as resume_lib
-from ecot_jax.training import train_step as step_lib, tower_pretrain
+from ecot_jax.training import language_stage, train_step as step_lib, tower_pretrain, word_align
+from ecot_jax.training.stage_cache import StageStopped
 from ecot_jax.training.metric_logging import MetricLogger, drop_records_after
 from ecot_jax.training.metrics import MetricAccumulator
 from ecot_jax.training.run_guards import (SigtermFlag, check_finite, check_token_budget, disk_full_as_user_error,
@@ -173,9 +174,11 @@ def _train(config: ml_collections.ConfigDict, workdir: str, config_name: str, si
     _check_workdir(config, workdir)
     prepare_inputs(config, config_name)
     config = generated_init.resolve_init_checkpoint(config)  # "generated:openvla" or a HF folder -> its import
-    try:  # tower_pretrain.steps > 0: the vision stage first; a SIGTERM stops it within a step
-        config = tower_pretrain.ensure_pretrained_towers(config, should_stop=lambda: sigterm.raised)
-    except tower_pretrain.StageStopped as stopped:
+    try:  # the stages before training, each on the last one's output; a SIGTERM stops one within a step
+        for ensure in (tower_pretrain.ensure_pretrained_towers, language_stage.ensure_language_stage,
+                       word_align.ensure_word_align):
+            config = ensure(config, should_stop=lambda: sigterm.raised)
+    except StageStopped as stopped:
         print(f"{stopped}; rerun the same command to make it again and train", flush=True)
         return _stopped_in_start_up(workdir)
     if sigterm.raised:  # during the world's generation or the init's import

@@ -1,0 +1,86 @@
+"""The stages a config runs before its training (the vision stage, the language stage, the word
+align stage): each turns the run's init checkpoint into a new one, written once under
+`DATA_ROOT/checkpoints/` and reused after.
+
+A stage's checkpoint is named after its init and a key of the stage's settings and version, so
+stages chain (`openvla-mini-KEY-towers-KEY-language-KEY-words-KEY`) and any change to one stage's
+settings remakes it and every stage after it:
+
+>>> import dataclasses
+>>> @dataclasses.dataclass(frozen=True)
+... class Settings:
+...     steps: int = 10
+>>> stage_dir("runs/openvla-mini-abc", "towers", Settings(), 1, "data/world").as_posix()
+'data/world/checkpoints/openvla-mini-abc-towers-5951ee6a0b'
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+
+class StageStopped(Exception):
+    """A stage was told to stop (a SIGTERM, by `should_stop`) before it finished; nothing was cached.
+    The stages are deterministic, so a rerun makes the same checkpoint."""
+
+
+def stage_dir(init_dir: str | Path, kind: str, settings, version: int, data_root: str | Path) -> Path:
+    """`DATA_ROOT/checkpoints/INIT-KIND-KEY`: KEY hashes the init's name, the settings and the version."""
+    identity = {"init": Path(init_dir).resolve().name, "settings": dataclasses.asdict(settings), "version": version}
+    key = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:10]
+    return Path(data_root) / "checkpoints" / f"{Path(init_dir).resolve().name}-{kind}-{key}"
+
+
+def write_checkpoint(out_dir: str | Path, params: dict, meta, init_dir: str | Path, metrics: dict,
+                     record: str = "tower_pretrain.json") -> Path:
+    """The init checkpoint at `init_dir` with `params` (a stage's output): its `meta`, tokenizer and
+    extras, plus `record` holding `metrics` (the stage's settings and held-out results). Atomic."""
+    from ecot_jax.checkpoints import Checkpointer
+    from ecot_jax.fileio import atomic_directory
+
+    with Checkpointer(init_dir) as source:
+        tokenizer, extras = source.tokenizer_dir, source.load_extras()
+    out_dir = Path(out_dir)
+    with atomic_directory(out_dir) as partial:
+        with Checkpointer(partial) as ckpt:
+            ckpt.save(0, params, meta, force=True)
+            ckpt.wait()
+            if tokenizer.is_dir():
+                ckpt.save_tokenizer(tokenizer)
+            if extras:
+                ckpt.save_extras(extras)
+        (Path(partial) / record).write_text(json.dumps(metrics, indent=1) + "\n")
+    return out_dir
+
+
+def cached_stage(config, kind: str, settings, version: int, make, record: str, what: str):
+    """A copy of `config` whose init_checkpoint is the stage's output: `make(params, meta) ->
+    (params, metrics)` run on the init now, unless the stage's checkpoint is cached. Prints one line
+    saying which. `what` says what the stage did, for that line and the run's init source."""
+    import jax
+
+    from ecot_jax.checkpoints import load_checkpoint
+
+    if not config.init_checkpoint:
+        raise ValueError(f"config.{record.removesuffix('.json')}.steps > 0 trains on from config.init_checkpoint, "
+                         f"which is ''; set an init checkpoint (e.g. generated:openvla) or the stage's steps=0")
+    out = stage_dir(config.init_checkpoint, kind, settings, version, config.data.root)
+    how = "cached"
+    if not out.is_dir():
+        if jax.process_count() > 1:
+            raise RuntimeError(f"{kind} stage: {out} is missing; make it once with a single-process run of the same "
+                               f"config before a multi-process run")
+        params, meta = load_checkpoint(config.init_checkpoint)
+        params, metrics = make(params, meta)
+        write_checkpoint(out, params, meta, config.init_checkpoint,
+                         {"settings": dataclasses.asdict(settings), **metrics}, record=record)
+        how = "made now"
+    print(f"init_checkpoint: {out} ({how}: {config.init_checkpoint} with {what})", flush=True)
+    resolved = copy.deepcopy(config)
+    resolved.init_checkpoint_source = f"{config.init_checkpoint_source}; {kind} stage ({out.name})"
+    resolved.init_checkpoint = str(out)
+    return resolved
