@@ -28,13 +28,13 @@ quiet.configure(quiet.verbose_requested(sys.argv))  # before TensorFlow loads
 
 def main(argv=None) -> int:
     from ecot_jax.training.language_stage import HELD_OUT_ROWS, LanguageSettings
+    from ecot_jax.training.stage_cache import add_settings_arguments
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--init", required=True, help="an init checkpoint (e.g. the vision stage's)")
     parser.add_argument("--tokenizer", required=True, help="the world's tokenizer directory")
     parser.add_argument("--out", required=True, help="where the init with the trained LLM goes (must not exist)")
-    for field in dataclasses.fields(LanguageSettings):
-        parser.add_argument(f"--{field.name}", type=type(field.default), default=field.default)
+    add_settings_arguments(parser, LanguageSettings)
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args(argv)
     if Path(args.out).exists():
@@ -45,9 +45,9 @@ def main(argv=None) -> int:
     from ecot_jax.checkpoints import load_checkpoint
     from ecot_jax.text.tokenizer import load_tokenizer
     from ecot_jax.training.language_stage import train_language_stage
-    from ecot_jax.training.stage_cache import write_checkpoint
+    from ecot_jax.training.stage_cache import settings_from_args, write_checkpoint
 
-    settings = LanguageSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(LanguageSettings)})
+    settings = settings_from_args(LanguageSettings, args)
     params, meta = load_checkpoint(args.init)
     params, report = train_language_stage(params, meta, load_tokenizer(args.tokenizer), settings)
     write_checkpoint(args.out, params, meta, args.init, {"settings": dataclasses.asdict(settings), **report},

@@ -29,15 +29,14 @@ quiet.configure(quiet.verbose_requested(sys.argv))  # before TensorFlow loads
 
 
 def main(argv=None) -> int:
+    from ecot_jax.training.stage_cache import add_settings_arguments
     from ecot_jax.training.word_align import AlignSettings
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--init", required=True, help="an init checkpoint (e.g. the language stage's)")
     parser.add_argument("--tokenizer", default=None, help="the tokenizer whose words the tokens take (default: the init's)")
     parser.add_argument("--out", required=True, help="where the init with the aligned projector goes (must not exist)")
-    for field in dataclasses.fields(AlignSettings):
-        parser.add_argument(f"--{field.name}", type=(lambda v: v.lower() in ("1", "true", "yes")) if field.type in ("bool", bool)
-                            else type(field.default), default=field.default)
+    add_settings_arguments(parser, AlignSettings)
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args(argv)
     if Path(args.out).exists():
@@ -45,10 +44,10 @@ def main(argv=None) -> int:
 
     from ecot_jax.checkpoints import Checkpointer, load_checkpoint
     from ecot_jax.text.tokenizer import load_tokenizer
-    from ecot_jax.training.stage_cache import write_checkpoint
+    from ecot_jax.training.stage_cache import settings_from_args, write_checkpoint
     from ecot_jax.training.word_align import align_projector
 
-    settings = AlignSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(AlignSettings)})
+    settings = settings_from_args(AlignSettings, args)
     params, meta = load_checkpoint(args.init)
     with Checkpointer(args.init) as source:
         tokenizer = load_tokenizer(args.tokenizer or source.tokenizer_dir)

@@ -17,6 +17,9 @@ import os
 
 import ml_collections
 
+from ecot_jax.training import language_stage, tower_pretrain, word_align
+from ecot_jax.training.stage_cache import config_section
+
 SYNTHETIC_ROOT = "data/synthetic"
 VARIANTS = ("tiny", "7b")
 # `init_checkpoint` value of the `:tiny` variants: a random-init OpenVLA Hugging Face checkpoint of
@@ -107,33 +110,14 @@ def base_config() -> ml_collections.ConfigDict:
     # vision towers on the world's renders (a dense per-patch objective: what is where, and where the
     # gripper is), as OpenVLA's towers come pretrained; the result is cached under
     # data.root/checkpoints/ and is the run's init.
-    c.tower_pretrain = ml_collections.ConfigDict()
-    c.tower_pretrain.steps = 0
-    c.tower_pretrain.batch = 32
-    c.tower_pretrain.frames = 6000
-    c.tower_pretrain.learning_rate = 1e-3
-    c.tower_pretrain.seed = 0
-    c.tower_pretrain.scene_summary = False  # every patch token also maps the whole scene (tower_pretrain.StageSettings)
+    c.tower_pretrain = config_section(tower_pretrain.StageSettings, steps=0)
     # Then the language stage (ecot_jax.training.language_stage): steps > 0 trains the LLM on text
     # alone, on the world's scenes written out as text and asked its vision-language questions.
-    c.language_stage = ml_collections.ConfigDict()
-    c.language_stage.steps = 0
-    c.language_stage.rows = 12_000
-    c.language_stage.batch = 32
-    c.language_stage.learning_rate = 2e-3
-    c.language_stage.max_len = 256
-    c.language_stage.seed = 1
+    c.language_stage = config_section(language_stage.LanguageSettings, steps=0)
     # Then the word align stage (ecot_jax.training.word_align): steps > 0 trains the projector alone
     # so each patch's token is the LLM's embedding of the words naming what covers it. Each stage's
     # output is cached like the vision stage's and is the next one's init.
-    c.word_align = ml_collections.ConfigDict()
-    c.word_align.steps = 0
-    c.word_align.frames = 3000
-    c.word_align.batch = 32
-    c.word_align.learning_rate = 1e-3
-    c.word_align.seed = 3
-    c.word_align.where_weight = 1.0
-    c.word_align.fresh_projector = True
+    c.word_align = config_section(word_align.AlignSettings, steps=0)
 
     c.mesh = ml_collections.ConfigDict()
     c.mesh.data = 1

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from ecot_jax.training.stage_cache import StageStopped, cached_stage
+from ecot_jax.training.stage_cache import StageStopped, cached_stage, settings_from_config
 
 VERSION = 1                     # bump when the rows or the objective change (new cache keys)
 HELD_OUT_ROWS = 400
@@ -174,7 +174,7 @@ def ensure_language_stage(config, should_stop=lambda: False):
     stage = config.get("language_stage")
     if stage is None or int(stage.steps) <= 0:
         return config
-    settings = LanguageSettings(**{f.name: type(f.default)(stage[f.name]) for f in dataclasses.fields(LanguageSettings)})
+    settings = settings_from_config(LanguageSettings, stage)
 
     def make(params, meta):
         from ecot_jax.text.tokenizer import load_tokenizer

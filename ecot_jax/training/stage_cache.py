@@ -35,6 +35,48 @@ def stage_dir(init_dir: str | Path, kind: str, settings, version: int, data_root
     return Path(data_root) / "checkpoints" / f"{Path(init_dir).resolve().name}-{kind}-{key}"
 
 
+def settings_from_config(settings_type, section):
+    """A stage's settings dataclass from its config section (`config.word_align`, ...): each field
+    the section has, as the field's type; a field it lacks keeps its default.
+
+    >>> @dataclasses.dataclass(frozen=True)
+    ... class Settings:
+    ...     steps: int = 10
+    ...     weight: float = 1.0
+    >>> settings_from_config(Settings, {"steps": 3, "other": "x"})
+    Settings(steps=3, weight=1.0)
+    """
+    return settings_type(**{f.name: type(f.default)(section[f.name]) for f in dataclasses.fields(settings_type)
+                            if f.name in section})
+
+
+def config_section(settings_type, **overrides):
+    """The config section (a ConfigDict) of a stage: its settings' defaults with `overrides`.
+
+    >>> @dataclasses.dataclass(frozen=True)
+    ... class Settings:
+    ...     steps: int = 10
+    >>> config_section(Settings, steps=0).steps
+    0
+    """
+    import ml_collections
+
+    return ml_collections.ConfigDict({**dataclasses.asdict(settings_type()), **overrides})
+
+
+def add_settings_arguments(parser, settings_type) -> None:
+    """One `--NAME` command-line flag per settings field, with the field's default (booleans take
+    true/false, 1/0, yes/no)."""
+    for field in dataclasses.fields(settings_type):
+        parse = (lambda v: v.lower() in ("1", "true", "yes")) if isinstance(field.default, bool) else type(field.default)
+        parser.add_argument(f"--{field.name}", type=parse, default=field.default)
+
+
+def settings_from_args(settings_type, args):
+    """The settings the `add_settings_arguments` flags of `args` give."""
+    return settings_type(**{f.name: getattr(args, f.name) for f in dataclasses.fields(settings_type)})
+
+
 def write_checkpoint(out_dir: str | Path, params: dict, meta, init_dir: str | Path, metrics: dict,
                      record: str = "tower_pretrain.json") -> Path:
     """The init checkpoint at `init_dir` with `params` (a stage's output): its `meta`, tokenizer and

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ecot_jax.training import stage_cache
 from ecot_jax.training.stage_cache import StageStopped, cached_stage, stage_dir, write_checkpoint  # noqa: F401 (re-exported)
 from ecot_jax.training.tower_targets import (CELL_PIXELS, COLOUR_CLASSES, KIND_CLASSES, gripper_offsets,
                                              patch_cells, render_frames, scene_map)
@@ -236,10 +237,8 @@ def pretrained_dir(init_dir: str | Path, settings: StageSettings, data_root: str
 
 
 def settings_from_config(stage) -> StageSettings:
-    """`config.tower_pretrain` (ConfigDict) -> StageSettings."""
-    return StageSettings(steps=int(stage.steps), batch=int(stage.batch), frames=int(stage.frames),
-                         learning_rate=float(stage.learning_rate), seed=int(stage.seed),
-                         scene_summary=bool(stage.get("scene_summary", False)))
+    """`config.tower_pretrain` (ConfigDict) -> StageSettings (`train_towers` is not a config field)."""
+    return stage_cache.settings_from_config(StageSettings, stage)
 
 
 def ensure_pretrained_towers(config, should_stop=lambda: False):
@@ -265,9 +264,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--init", required=True, help="an init checkpoint directory (e.g. an imported OpenVLA-format one)")
     parser.add_argument("--out", required=True, help="where the checkpoint with pretrained towers goes (must not exist)")
-    for field in dataclasses.fields(StageSettings):
-        parser.add_argument(f"--{field.name}", type=(lambda v: v.lower() in ("1", "true", "yes")) if field.type in ("bool", bool)
-                            else type(field.default), default=field.default)
+    stage_cache.add_settings_arguments(parser, StageSettings)
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args(argv)
     quiet.configure(args.verbose)
@@ -275,7 +272,7 @@ def main(argv=None) -> int:
 
     if Path(args.out).exists():
         parser.error(f"--out {args.out} exists; pick a new directory")
-    settings = StageSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(StageSettings)})
+    settings = stage_cache.settings_from_args(StageSettings, args)
     params, meta = load_checkpoint(args.init)
     params, metrics = pretrain_towers(params, meta.model, settings)
     write_checkpoint(args.out, params, meta, args.init, {"settings": dataclasses.asdict(settings), **metrics})

@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from ecot_jax.training.stage_cache import StageStopped, cached_stage
+from ecot_jax.training.stage_cache import StageStopped, cached_stage, settings_from_config
 
 VERSION = 1                     # bump when the renders, targets or the objective change (new cache keys)
 
@@ -242,7 +242,7 @@ def ensure_word_align(config, should_stop=lambda: False):
     stage = config.get("word_align")
     if stage is None or int(stage.steps) <= 0:
         return config
-    settings = AlignSettings(**{f.name: type(f.default)(stage[f.name]) for f in dataclasses.fields(AlignSettings)})
+    settings = settings_from_config(AlignSettings, stage)
 
     def make(params, meta):
         from ecot_jax.text.tokenizer import load_tokenizer
