@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from ecot_jax.training.stage_cache import StageStopped, cached_stage, settings_from_config
+from ecot_jax.training.stage_cache import StageStopped, cached_stage
 
 VERSION = 1                     # bump when the rows or the objective change (new cache keys)
 HELD_OUT_ROWS = 400
@@ -171,15 +171,10 @@ def ensure_language_stage(config, should_stop=lambda: False):
     """`config` itself when `config.language_stage.steps` is 0; else a copy whose init_checkpoint is
     the init with its LLM through the language stage (made now if it is not cached), on the world's
     tokenizer (`config.tokenizer`)."""
-    stage = config.get("language_stage")
-    if stage is None or int(stage.steps) <= 0:
-        return config
-    settings = settings_from_config(LanguageSettings, stage)
-
-    def make(params, meta):
+    def make(params, meta, settings):
         from ecot_jax.text.tokenizer import load_tokenizer
 
         return train_language_stage(params, meta, load_tokenizer(config.tokenizer), settings, should_stop=should_stop)
 
-    return cached_stage(config, "language", settings, VERSION, make, record="language_stage.json",
+    return cached_stage(config, "language_stage", "language", LanguageSettings, VERSION, make,
                         what="its LLM through the language stage (the scenes as text), ecot_jax.training.language_stage")

@@ -99,17 +99,22 @@ def write_checkpoint(out_dir: str | Path, params: dict, meta, init_dir: str | Pa
     return out_dir
 
 
-def cached_stage(config, kind: str, settings, version: int, make, record: str, what: str):
-    """A copy of `config` whose init_checkpoint is the stage's output: `make(params, meta) ->
-    (params, metrics)` run on the init now, unless the stage's checkpoint is cached. Prints one line
-    saying which. `what` says what the stage did, for that line and the run's init source."""
+def cached_stage(config, section: str, kind: str, settings_type, version: int, make, what: str):
+    """`config` itself when `config.<section>.steps` is 0 (or there is no such section); else a copy
+    whose init_checkpoint is the stage's output: `make(params, meta, settings) -> (params, metrics)`
+    run on the init now, unless the stage's checkpoint is cached. Prints one line saying which.
+    `kind` names the stage in checkpoint names; `what` says what it did, for that line."""
     import jax
 
     from ecot_jax.checkpoints import load_checkpoint
 
+    stage = config.get(section)
+    if stage is None or int(stage.steps) <= 0:
+        return config
     if not config.init_checkpoint:
-        raise ValueError(f"config.{record.removesuffix('.json')}.steps > 0 trains on from config.init_checkpoint, "
-                         f"which is ''; set an init checkpoint (e.g. generated:openvla) or the stage's steps=0")
+        raise ValueError(f"config.{section}.steps > 0 trains on from config.init_checkpoint, which is ''; "
+                         f"set an init checkpoint (e.g. generated:openvla) or {section}.steps=0")
+    settings = settings_from_config(settings_type, stage)
     out = stage_dir(config.init_checkpoint, kind, settings, version, config.data.root)
     how = "cached"
     if not out.is_dir():
@@ -117,9 +122,9 @@ def cached_stage(config, kind: str, settings, version: int, make, record: str, w
             raise RuntimeError(f"{kind} stage: {out} is missing; make it once with a single-process run of the same "
                                f"config before a multi-process run")
         params, meta = load_checkpoint(config.init_checkpoint)
-        params, metrics = make(params, meta)
+        params, metrics = make(params, meta, settings)
         write_checkpoint(out, params, meta, config.init_checkpoint,
-                         {"settings": dataclasses.asdict(settings), **metrics}, record=record)
+                         {"settings": dataclasses.asdict(settings), **metrics}, record=f"{section}.json")
         how = "made now"
     print(f"init_checkpoint: {out} ({how}: {config.init_checkpoint} with {what})", flush=True)
     resolved = copy.deepcopy(config)

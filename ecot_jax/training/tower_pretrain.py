@@ -245,15 +245,9 @@ def ensure_pretrained_towers(config, should_stop=lambda: False):
     """`config` itself when `config.tower_pretrain.steps` is 0; else a copy whose init_checkpoint is
     the init with its towers pretrained (made now if it is not cached), after printing one line.
     `should_stop`: as in `pretrain_towers` (StageStopped, nothing cached)."""
-    stage = config.get("tower_pretrain")
-    if stage is None or int(stage.steps) <= 0:
-        return config
-    settings = settings_from_config(stage)
-    return cached_stage(config, "towers", settings, VERSION,
-                        lambda params, meta: pretrain_towers(params, meta.model, settings, should_stop=should_stop),
-                        record="tower_pretrain.json",
-                        what=f"its vision towers pretrained on the world's renders for {settings.steps} steps, "
-                             f"ecot_jax.training.tower_pretrain")
+    return cached_stage(config, "tower_pretrain", "towers", StageSettings, VERSION,
+                        lambda params, meta, settings: pretrain_towers(params, meta.model, settings, should_stop=should_stop),
+                        what="its vision towers pretrained on the world's renders, ecot_jax.training.tower_pretrain")
 
 
 def main(argv=None) -> int:

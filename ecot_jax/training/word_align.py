@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from ecot_jax.training.stage_cache import StageStopped, cached_stage, settings_from_config
+from ecot_jax.training.stage_cache import StageStopped, cached_stage
 
 VERSION = 1                     # bump when the renders, targets or the objective change (new cache keys)
 
@@ -236,18 +236,13 @@ def align_projector(params: dict, meta, tokenizer, settings: AlignSettings, log=
 
 
 def ensure_word_align(config, should_stop=lambda: False):
-    """`config` itself when `config.word_align.steps` is 0; else a copy
-    whose init_checkpoint is the init with its projector aligned (made now if it is not cached), to
-    the words of the world's tokenizer (`config.tokenizer`)."""
-    stage = config.get("word_align")
-    if stage is None or int(stage.steps) <= 0:
-        return config
-    settings = settings_from_config(AlignSettings, stage)
-
-    def make(params, meta):
+    """`config` itself when `config.word_align.steps` is 0; else a copy whose init_checkpoint is the
+    init with its projector aligned (made now if it is not cached) to the words of the world's
+    tokenizer (`config.tokenizer`)."""
+    def make(params, meta, settings):
         from ecot_jax.text.tokenizer import load_tokenizer
 
         return align_projector(params, meta, load_tokenizer(config.tokenizer), settings, should_stop=should_stop)
 
-    return cached_stage(config, "words", settings, VERSION, make, record="word_align.json",
+    return cached_stage(config, "word_align", "words", AlignSettings, VERSION, make,
                         what="its projector aligned to the LLM's words, ecot_jax.training.word_align")
