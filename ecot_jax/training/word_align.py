@@ -104,8 +104,8 @@ def fresh_projector(model_config, features: np.ndarray, seed: int) -> dict:
     """A new projector for `features` f32[B, P, Dv]: Flax's init with its first layer divided by the
     features' rms (the towers' tokens are ~100 in norm) and its last by sqrt(width), so its tokens
     start near the embeddings' unit norm. From the init's own projector (tokens 43x the embeddings'
-    norm) Adam did not reach the words in 1,500 steps: held-out colour-word accuracy 0.18 against
-    0.95 from this one (1,000 frames, the probe world)."""
+    norm) Adam did not reach the words in 1,500 steps: held-out colour-word accuracy 0.16 against
+    0.93 from this one (3,000 frames, the probe world, words only)."""
     import jax
 
     from ecot_jax.models.projector import Projector
