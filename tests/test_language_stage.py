@@ -53,41 +53,40 @@ def test_a_run_trains_the_llm_and_keeps_the_rest(load_tool, random_checkpoint_di
 
 
 def test_a_config_chains_the_stages_and_reuses_each(random_checkpoint_dir, world_words_tokenizer, tmp_path, capsys):
-    """The trainer's stages on a config: vision stage, language stage, word align, each on the last
-    one's output, cached under data.root/checkpoints/ and reused by a second start; a changed word
-    align setting remakes only that stage."""
+    """The trainer's stages on a config: the language stage, then word align on its output (the
+    vision stage before them chains the same way; tests/test_tower_pretrain.py), each cached under
+    data.root/checkpoints/ and reused by a second start; a changed word align setting remakes only
+    that stage."""
     from ecot_jax.checkpoints import load_checkpoint
     from ecot_jax.testing.param_trees import changed_parts
-    from ecot_jax.training import config_defaults, tower_pretrain, word_align
+    from ecot_jax.training import config_defaults, word_align
 
     config = config_defaults.base_config()
     config.init_checkpoint = str(random_checkpoint_dir)
     config.tokenizer = str(world_words_tokenizer)
     config.data.root = str(tmp_path)
-    config.tower_pretrain.update(steps=2, batch=2, frames=8)
     config.language_stage.update(steps=2, rows=410, batch=4, max_len=192)
     config.word_align.update(steps=3, frames=8, batch=4)
 
     def start(config):
-        for ensure in (tower_pretrain.ensure_pretrained_towers, language_stage.ensure_language_stage,
-                       word_align.ensure_word_align):
+        for ensure in (language_stage.ensure_language_stage, word_align.ensure_word_align):
             config = ensure(config)
         return config
 
     resolved = start(config)
-    assert capsys.readouterr().out.count("made now") == 3
+    assert capsys.readouterr().out.count("made now") == 2
     name = Path(resolved.init_checkpoint).name
-    assert name.startswith(random_checkpoint_dir.name + "-towers-") and "-language-" in name and "-words-" in name
+    assert name.startswith(random_checkpoint_dir.name + "-language-") and "-words-" in name
     assert "language stage (" in resolved.init_checkpoint_source and "words stage (" in resolved.init_checkpoint_source
     words, _ = load_checkpoint(resolved.init_checkpoint)
     language, _ = load_checkpoint(resolved.init_checkpoint.rsplit("-words-", 1)[0])
     assert changed_parts(language, words) == {"projector"}
 
     assert start(config).init_checkpoint == resolved.init_checkpoint
-    assert capsys.readouterr().out.count("cached") == 3
+    assert capsys.readouterr().out.count("cached") == 2
     config.word_align.where_weight = 0.0
     other = start(config)
     printed = capsys.readouterr().out
-    assert printed.count("cached") == 2 and printed.count("made now") == 1
+    assert printed.count("cached") == 1 and printed.count("made now") == 1
     assert other.init_checkpoint != resolved.init_checkpoint
     assert other.init_checkpoint.rsplit("-words-", 1)[0] == resolved.init_checkpoint.rsplit("-words-", 1)[0]

@@ -27,6 +27,7 @@ from ecot_jax.training.stage_cache import StageStopped, cached_stage
 
 VERSION = 1                     # bump when the rows or the objective change (new cache keys)
 HELD_OUT_ROWS = 400
+EVAL_CHUNK = 64                 # rows per held-out evaluation call
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,13 +120,33 @@ def train_language_stage(params: dict, meta, tokenizer, settings: LanguageSettin
         hidden, _ = module.llm.hidden_states(module.llm.embed(tokens), positions, mask)
         return module.llm.lm_logits(hidden)
 
-    def loss_and_accuracy(llm, batch):
+    def sums(llm, batch):
+        """(summed cross-entropy, right answer tokens, answer tokens) over the batch's targets."""
         logits = model.apply({"params": {**params, "llm": llm}}, batch["tokens"], batch["token_mask"],
                              method=text_logits)[:, :-1]
         targets, weight = batch["tokens"][:, 1:], batch["loss_mask"][:, 1:]
         ce = optax.softmax_cross_entropy_with_integer_labels(logits, targets)
-        count = jnp.maximum(weight.sum(), 1)
-        return (ce * weight).sum() / count, ((logits.argmax(-1) == targets) * weight).sum() / count
+        return (ce * weight).sum(), ((logits.argmax(-1) == targets) * weight).sum(), weight.sum()
+
+    def loss_and_accuracy(llm, batch):
+        ce, hits, count = sums(llm, batch)
+        count = jnp.maximum(count, 1)
+        return ce / count, hits / count
+
+    sums_of_chunk = jax.jit(sums)
+
+    def evaluate(llm, rows: dict[str, np.ndarray]) -> tuple[float, float]:
+        """Held-out loss and accuracy per answer token, in chunks of EVAL_CHUNK rows (the last one
+        padded with copies of its first row that have no target), so any number of rows runs one
+        compiled program."""
+        total = np.zeros(3)
+        for start in range(0, len(rows["tokens"]), EVAL_CHUNK):
+            chunk = {k: v[start:start + EVAL_CHUNK] for k, v in rows.items()}
+            pad = EVAL_CHUNK - len(chunk["tokens"])
+            chunk = {k: np.concatenate([v, np.repeat(v[:1] if k != "loss_mask" else np.zeros_like(v[:1]), pad, 0)])
+                     for k, v in chunk.items()}
+            total += np.array([float(x) for x in sums_of_chunk(llm, chunk)])
+        return total[0] / max(total[2], 1), total[1] / max(total[2], 1)
 
     schedule = optax.warmup_cosine_decay_schedule(0.0, settings.learning_rate, min(200, settings.steps // 10 + 1),
                                                   settings.steps)
@@ -139,7 +160,6 @@ def train_language_stage(params: dict, meta, tokenizer, settings: LanguageSettin
         updates, opt_state = optimizer.update(grads, opt_state, llm)
         return optax.apply_updates(llm, updates), opt_state, loss, accuracy
 
-    evaluate = jax.jit(loss_and_accuracy)
     held = token_rows(batcher, tokenizer, held_rows, settings.max_len)
     rng = np.random.default_rng([settings.seed, 7])
     began = time.perf_counter()
