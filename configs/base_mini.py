@@ -15,8 +15,9 @@ fine-tune it, as ECoT fine-tunes OpenVLA-7B.
 
 The first run generates the world (`data/base_world`: 480 Bridge episodes and as many recovery
 episodes at noise 0.25 x the expert's step, 160 fractal and 160 taco episodes, 12,000
-vision-language rows), then the towers' vision stage (5 minutes), the language stage (about 25
-minutes) and the word align stage (2 minutes), each cached in the world's checkpoints/. Re-running the same --workdir resumes from its newest checkpoint.
+vision-language rows), then the towers' vision stage (5 minutes), the language stage (about 30
+minutes) and the word align stage (2 minutes), each cached in the world's checkpoints/. Re-running
+the same --workdir resumes from its newest checkpoint.
 """
 
 from ecot_jax.training import config_defaults
