@@ -52,3 +52,15 @@ def test_the_tool_aligns_the_projector_and_keeps_the_rest(load_tool, random_chec
     assert (out / "tokenizer").is_dir()
     with pytest.raises(SystemExit):
         tool.main(["--init", str(random_checkpoint_dir), "--out", str(out)])   # --out exists
+
+
+def test_a_config_stage_without_a_tokenizer_says_so(random_checkpoint_dir, tmp_path):
+    from ecot_jax.training import config_defaults
+
+    config = config_defaults.base_config()
+    config.init_checkpoint = str(random_checkpoint_dir)
+    config.data.root = str(tmp_path)
+    config.word_align.steps = 3
+    with pytest.raises(ValueError, match="config.word_align.steps > 0 needs config.tokenizer"):
+        word_align.ensure_word_align(config)
+    assert not (tmp_path / "checkpoints").exists()

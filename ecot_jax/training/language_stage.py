@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from ecot_jax.training.stage_cache import StageStopped, cached_stage
+from ecot_jax.training.stage_cache import StageStopped, cached_stage, config_tokenizer
 
 VERSION = 1                     # bump when the rows or the objective change (new cache keys)
 HELD_OUT_ROWS = 400
@@ -192,9 +192,7 @@ def ensure_language_stage(config, should_stop=lambda: False):
     the init with its LLM through the language stage (made now if it is not cached), on the world's
     tokenizer (`config.tokenizer`)."""
     def make(params, meta, settings):
-        from ecot_jax.text.tokenizer import load_tokenizer
-
-        return train_language_stage(params, meta, load_tokenizer(config.tokenizer), settings, should_stop=should_stop)
+        return train_language_stage(params, meta, config_tokenizer(config, "language_stage"), settings, should_stop=should_stop)
 
     return cached_stage(config, "language_stage", "language", LanguageSettings, VERSION, make,
                         what="its LLM through the language stage (the scenes as text), ecot_jax.training.language_stage")

@@ -77,6 +77,17 @@ def settings_from_args(settings_type, args):
     return settings_type(**{f.name: getattr(args, f.name) for f in dataclasses.fields(settings_type)})
 
 
+def config_tokenizer(config, section: str):
+    """The world's tokenizer a text-side stage (`section`) works in: `config.tokenizer`, loaded.
+    Raises ValueError when the config names none."""
+    from ecot_jax.text.tokenizer import load_tokenizer
+
+    if not config.tokenizer:
+        raise ValueError(f"config.{section}.steps > 0 needs config.tokenizer, the world's tokenizer directory "
+                         f"(e.g. data/base_world/tokenizer); it is ''")
+    return load_tokenizer(config.tokenizer)
+
+
 def write_checkpoint(out_dir: str | Path, params: dict, meta, init_dir: str | Path, metrics: dict,
                      record: str = "tower_pretrain.json") -> Path:
     """The init checkpoint at `init_dir` with `params` (a stage's output): its `meta`, tokenizer and

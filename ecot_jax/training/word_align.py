@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from ecot_jax.training.stage_cache import StageStopped, cached_stage
+from ecot_jax.training.stage_cache import StageStopped, cached_stage, config_tokenizer
 
 VERSION = 1                     # bump when the renders, targets or the objective change (new cache keys)
 
@@ -240,9 +240,7 @@ def ensure_word_align(config, should_stop=lambda: False):
     init with its projector aligned (made now if it is not cached) to the words of the world's
     tokenizer (`config.tokenizer`)."""
     def make(params, meta, settings):
-        from ecot_jax.text.tokenizer import load_tokenizer
-
-        return align_projector(params, meta, load_tokenizer(config.tokenizer), settings, should_stop=should_stop)
+        return align_projector(params, meta, config_tokenizer(config, "word_align"), settings, should_stop=should_stop)
 
     return cached_stage(config, "word_align", "words", AlignSettings, VERSION, make,
                         what="its projector aligned to the LLM's words, ecot_jax.training.word_align")
