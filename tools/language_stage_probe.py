@@ -13,8 +13,6 @@ aligns the projector to.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -28,30 +26,22 @@ quiet.configure(quiet.verbose_requested(sys.argv))  # before TensorFlow loads
 
 def main(argv=None) -> int:
     from ecot_jax.training.language_stage import HELD_OUT_ROWS, LanguageSettings
-    from ecot_jax.training.stage_cache import add_settings_arguments
+    from ecot_jax.training.stage_cache import parse_stage_args, stage_parser, write_stage_output
 
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--init", required=True, help="an init checkpoint (e.g. the vision stage's)")
+    parser = stage_parser(__doc__.split("\n\n")[0], LanguageSettings, init_help="an init checkpoint (e.g. the vision stage's)",
+                          out_help="where the init with the trained LLM goes")
     parser.add_argument("--tokenizer", required=True, help="the world's tokenizer directory")
-    parser.add_argument("--out", required=True, help="where the init with the trained LLM goes (must not exist)")
-    add_settings_arguments(parser, LanguageSettings)
-    parser.add_argument("--verbose", action="store_true")
-    args = parser.parse_args(argv)
-    if Path(args.out).exists():
-        parser.error(f"--out {args.out} exists; pick a new directory")
-    if args.rows <= HELD_OUT_ROWS:
+    args, settings = parse_stage_args(parser, LanguageSettings, argv)
+    if settings.rows <= HELD_OUT_ROWS:
         parser.error(f"--rows must exceed the {HELD_OUT_ROWS} held-out rows")
 
     from ecot_jax.checkpoints import load_checkpoint
     from ecot_jax.text.tokenizer import load_tokenizer
     from ecot_jax.training.language_stage import train_language_stage
-    from ecot_jax.training.stage_cache import settings_from_args, write_checkpoint
 
-    settings = settings_from_args(LanguageSettings, args)
     params, meta = load_checkpoint(args.init)
     params, report = train_language_stage(params, meta, load_tokenizer(args.tokenizer), settings)
-    write_checkpoint(args.out, params, meta, args.init, {"settings": dataclasses.asdict(settings), **report},
-                     record="language_stage.json")
+    write_stage_output(args, params, meta, settings, report, record="language_stage.json")
     print(f"wrote {args.out}: {args.init} with its LLM trained on the scenes as text; train on with "
           f"--config.init_checkpoint={args.out} --config.tower_pretrain.steps=0")
     return 0

@@ -14,8 +14,6 @@ writes the init with its projector replaced, for `train.py --config.init_checkpo
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -29,31 +27,23 @@ quiet.configure(quiet.verbose_requested(sys.argv))  # before TensorFlow loads
 
 
 def main(argv=None) -> int:
-    from ecot_jax.training.stage_cache import add_settings_arguments
+    from ecot_jax.training.stage_cache import parse_stage_args, stage_parser, write_stage_output
     from ecot_jax.training.word_align import AlignSettings
 
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--init", required=True, help="an init checkpoint (e.g. the language stage's)")
+    parser = stage_parser(__doc__.split("\n\n")[0], AlignSettings, init_help="an init checkpoint (e.g. the language stage's)",
+                          out_help="where the init with the aligned projector goes")
     parser.add_argument("--tokenizer", default=None, help="the tokenizer whose words the tokens take (default: the init's)")
-    parser.add_argument("--out", required=True, help="where the init with the aligned projector goes (must not exist)")
-    add_settings_arguments(parser, AlignSettings)
-    parser.add_argument("--verbose", action="store_true")
-    args = parser.parse_args(argv)
-    if Path(args.out).exists():
-        parser.error(f"--out {args.out} exists; pick a new directory")
+    args, settings = parse_stage_args(parser, AlignSettings, argv)
 
     from ecot_jax.checkpoints import Checkpointer, load_checkpoint
     from ecot_jax.text.tokenizer import load_tokenizer
-    from ecot_jax.training.stage_cache import settings_from_args, write_checkpoint
     from ecot_jax.training.word_align import align_projector
 
-    settings = settings_from_args(AlignSettings, args)
     params, meta = load_checkpoint(args.init)
     with Checkpointer(args.init) as source:
         tokenizer = load_tokenizer(args.tokenizer or source.tokenizer_dir)
     params, report = align_projector(params, meta, tokenizer, settings)
-    write_checkpoint(args.out, params, meta, args.init, {"settings": dataclasses.asdict(settings), **report},
-                     record="word_align.json")
+    write_stage_output(args, params, meta, settings, report, record="word_align.json")
     what = "aligned to the LLM's words" if settings.steps else "untrained (the control)"
     print(f"wrote {args.out}: {args.init} with its projector {what}; train on with "
           f"--config.init_checkpoint={args.out} --config.tower_pretrain.steps=0")

@@ -77,6 +77,34 @@ def settings_from_args(settings_type, args):
     return settings_type(**{f.name: getattr(args, f.name) for f in dataclasses.fields(settings_type)})
 
 
+def stage_parser(description: str, settings_type, init_help: str, out_help: str):
+    """The command line of a stage run on one checkpoint (`python -m ecot_jax.training.tower_pretrain`,
+    the stage tools): --init, --out (must not exist), one flag per settings field, --verbose."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--init", required=True, help=init_help)
+    parser.add_argument("--out", required=True, help=f"{out_help} (must not exist)")
+    add_settings_arguments(parser, settings_type)
+    parser.add_argument("--verbose", action="store_true")
+    return parser
+
+
+def parse_stage_args(parser, settings_type, argv):
+    """`(args, settings)` from a `stage_parser` command line; an --out that exists is a usage error."""
+    args = parser.parse_args(argv)
+    if Path(args.out).exists():
+        parser.error(f"--out {args.out} exists; pick a new directory")
+    return args, settings_from_args(settings_type, args)
+
+
+def write_stage_output(args, params: dict, meta, settings, report: dict, record: str) -> Path:
+    """A stage run's checkpoint at `args.out`: `args.init` with `params`, `record` holding the
+    settings and the stage's report (as a config's stage writes it)."""
+    return write_checkpoint(args.out, params, meta, args.init, {"settings": dataclasses.asdict(settings), **report},
+                            record=record)
+
+
 def config_tokenizer(config, section: str):
     """The world's tokenizer a text-side stage (`section`) works in: `config.tokenizer`, loaded.
     Raises ValueError when the config names none."""

@@ -251,25 +251,18 @@ def ensure_pretrained_towers(config, should_stop=lambda: False):
 
 
 def main(argv=None) -> int:
-    import argparse
-
     from ecot_jax import quiet
 
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--init", required=True, help="an init checkpoint directory (e.g. an imported OpenVLA-format one)")
-    parser.add_argument("--out", required=True, help="where the checkpoint with pretrained towers goes (must not exist)")
-    stage_cache.add_settings_arguments(parser, StageSettings)
-    parser.add_argument("--verbose", action="store_true")
-    args = parser.parse_args(argv)
+    parser = stage_cache.stage_parser(__doc__.split("\n\n")[0], StageSettings,
+                                      init_help="an init checkpoint directory (e.g. an imported OpenVLA-format one)",
+                                      out_help="where the checkpoint with pretrained towers goes")
+    args, settings = stage_cache.parse_stage_args(parser, StageSettings, argv)
     quiet.configure(args.verbose)
     from ecot_jax.checkpoints import load_checkpoint
 
-    if Path(args.out).exists():
-        parser.error(f"--out {args.out} exists; pick a new directory")
-    settings = stage_cache.settings_from_args(StageSettings, args)
     params, meta = load_checkpoint(args.init)
     params, metrics = pretrain_towers(params, meta.model, settings)
-    write_checkpoint(args.out, params, meta, args.init, {"settings": dataclasses.asdict(settings), **metrics})
+    stage_cache.write_stage_output(args, params, meta, settings, metrics, record="tower_pretrain.json")
     print(f"wrote {args.out}")
     return 0
 
