@@ -108,12 +108,19 @@ def test_on_path_agreement_scores_the_expert_whole_and_a_still_policy_by_its_zer
     expert = agreement(lambda env: decoded(expert_action(env)))
     assert expert["frames"] == len(labels) and expert["left_out"] == 2 * len(specs)
     assert expert["whole_action"] == 1.0 and expert["invalid"] == 0
+    assert set(expert["direction"].values()) == {1.0}
+    assert {"approach", "descend"} <= set(expert["per_phase"])
+    assert sum(part["frames"] for part in expert["per_phase"].values()) == expert["frames"]
+    assert all(part["whole_action"] == 1.0 for part in expert["per_phase"].values())
 
     still = agreement(lambda env: np.array([0, 0, 0, 0, 0, 0, 1.0], np.float32))
     bins = tool.action_bins(labels, stats, "bounds_q99")
     zero = tool.action_bins(np.array([0, 0, 0, 0, 0, 0, 1.0]), stats, "bounds_q99")
     assert still["whole_action"] == round(float((bins == zero).all(axis=1).mean()), 4) < 0.3
     assert still["per_axis"]["x"] == round(float((bins[:, 0] == zero[0]).mean()), 4) < 1.0
+    # standing still is the right way exactly where the label stands still too
+    assert still["direction"]["x"] == still["per_axis"]["x"]
+    assert still["per_phase"]["descend"]["direction"]["z"] < 0.5   # descending is moving down
 
     broken = agreement(lambda env: np.full(7, np.nan, np.float32))
     assert broken["invalid"] == broken["frames"] == len(labels) and broken["whole_action"] == 0.0

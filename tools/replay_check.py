@@ -140,14 +140,21 @@ def on_path_agreement(policy, envs: list, stats: dict, normalization: str) -> di
     bridge_orig`), so those two are left out (`left_out`). Returns the scored frames, the fraction
     answered whole (all 7 bins) and per axis, and the invalid answers (no action: wrong on every
     axis), e.g. `{"frames": 65, "left_out": 4, "whole_action": 0.91, "per_axis": {"x": 0.95, ...,
-    "gripper": 1.0}, "invalid": 0}`.
+    "gripper": 1.0}, "invalid": 0, ...}`. Also:
+    - `direction`: per axis, the share of frames whose answer moves the label's way (more, less or
+      not at all, the bin against the zero action's bin); right here and wrong in `per_axis` is
+      the right direction by the wrong amount;
+    - `per_phase`: the same three numbers for the frames of each phase of the expert's plan
+      (`{"approach": {"frames": 20, "whole_action": 0.8, "per_axis": {...}, "direction": {...}}, ...}`),
+      so a policy's errors can be placed: lining up above the object, descending, carrying.
     """
     from ecot_jax.sim.expert import expert_for
 
     observations = [env.observation() for env in envs]
     slots = list(range(len(envs)))
     policy.reset(slots)
-    right, invalid, left_out = [], 0, 0
+    zero = action_bins(np.zeros(7), stats, normalization)
+    right, same_way, phases, invalid, left_out = [], [], [], 0, 0
     while slots:
         acts = policy.act(slots, [observations[i] for i in slots])
         running = []
@@ -159,16 +166,29 @@ def on_path_agreement(policy, envs: list, stats: dict, normalization: str) -> di
             elif action is None or action.shape != (7,) or not np.isfinite(action).all():
                 invalid += 1
                 right.append(np.zeros(7, bool))
+                same_way.append(np.zeros(7, bool))
+                phases.append(phase)
             else:
-                right.append(action_bins(action, stats, normalization) == action_bins(label, stats, normalization))
+                answer, wanted = action_bins(action, stats, normalization), action_bins(label, stats, normalization)
+                right.append(answer == wanted)
+                same_way.append(np.sign(answer - zero) == np.sign(wanted - zero))
+                phases.append(phase)
             if phase != "done":
                 observations[i], _, done, _ = envs[i].step(label)
                 if not done:
                     running.append(i)
         slots = running
-    right = np.stack(right)
-    return {"frames": len(right), "left_out": left_out, "whole_action": round(float(right.all(axis=1).mean()), 4),
-            "per_axis": {axis: round(float(v), 4) for axis, v in zip(AXES, right.mean(axis=0))}, "invalid": invalid}
+    right, same_way, phases = np.stack(right), np.stack(same_way), np.array(phases)
+
+    def scores(rows: np.ndarray) -> dict:
+        return {"frames": int(rows.sum()), "whole_action": round(float(right[rows].all(axis=1).mean()), 4),
+                "per_axis": {axis: round(float(v), 4) for axis, v in zip(AXES, right[rows].mean(axis=0))},
+                "direction": {axis: round(float(v), 4) for axis, v in zip(AXES, same_way[rows].mean(axis=0))}}
+
+    every = scores(np.ones(len(right), bool))
+    return {"frames": every["frames"], "left_out": left_out, "whole_action": every["whole_action"],
+            "per_axis": every["per_axis"], "invalid": invalid, "direction": every["direction"],
+            "per_phase": {phase: scores(phases == phase) for phase in dict.fromkeys(phases)}}
 
 
 def main(argv=None) -> int:
@@ -211,6 +231,10 @@ def main(argv=None) -> int:
                       f"{agreement['whole_action']:.3f}; per axis "
                       + ", ".join(f"{axis} {v:.3f}" for axis, v in agreement["per_axis"].items())
                       + f"; invalid {agreement['invalid']}")
+                for phase, part in agreement["per_phase"].items():
+                    print(f"  {phase:>12} ({part['frames']:>4} frames): whole {part['whole_action']:.3f}; right / right way "
+                          + ", ".join(f"{axis} {part['per_axis'][axis]:.2f} / {part['direction'][axis]:.2f}"
+                                      for axis in ("x", "y", "z", "yaw", "gripper")))
     if args.json:
         print(json.dumps(summary))
     return 0

@@ -158,3 +158,33 @@ def vlm_image_reliance(generator, source, batcher, *, rows: int = 64, batch_size
         return {"rows": len(wanted), "tokens": 0}
     return {"rows": len(wanted), "tokens": result["tokens"]["VLM_ANSWER"],
             **{metric: result[metric]["VLM_ANSWER"] for metric in METRICS}}
+
+
+def action_token_probabilities(generator, batcher, instructions: Sequence[str], chains: Sequence[str],
+                               normalized_actions: np.ndarray, images: np.ndarray, *,
+                               batch_size: int = 16) -> np.ndarray:
+    """f64[N, D, n_bins]: teacher-forced, each action token's distribution over the action ids
+    (`generator.action_tokenizer.first_id` .. `last_id`, renormalised over them), for rows of
+    `instructions`, `chains` ("" for a checkpoint without reasoning), the true
+    `normalized_actions: f[N, D]` (the tokens before each one) and `images: uint8[N, S, S, 3]`;
+    `batcher` as for `image_reliance`. A row whose action tokens do not fit is an error."""
+    tokens = generator.action_tokenizer
+    text_logits, params = jitted_text_logits(generator.sampler.model), generator.sampler.params
+    action_ids = tokens.encode(np.asarray(normalized_actions))
+    out = []
+    for start in range(0, len(instructions), batch_size):
+        stop = min(start + batch_size, len(instructions))
+        batch = batcher.robot(list(instructions[start:stop]), list(chains[start:stop]), action_ids[start:stop])
+        # float64: a sharp model's unlikely bins would underflow to 0 in float32
+        logits = np.asarray(text_logits(params, batch.tokens, images[start:stop], batch.token_mask), np.float64)
+        # logits[:, t] predict token t + 1 (as `training.loss.shifted_targets` scores them)
+        slots = (np.asarray(batch.kinds)[:, 1:] == TokenKind.ACTION) & np.asarray(batch.loss_mask, bool)[:, 1:]
+        for row in range(stop - start):
+            where = np.flatnonzero(slots[row])
+            if len(where) != action_ids.shape[1]:
+                raise ValueError(f"row {start + row}: {len(where)} action tokens scored, expected "
+                                 f"{action_ids.shape[1]} (a chain too long for the batcher's rows?)")
+            picked = logits[row, where, tokens.first_id:tokens.last_id + 1]
+            picked = np.exp(picked - picked.max(axis=-1, keepdims=True))
+            out.append(picked / picked.sum(axis=-1, keepdims=True))
+    return np.stack(out)
