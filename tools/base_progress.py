@@ -2,7 +2,9 @@
 (teacher-forced action accuracy with each frame's own image against another episode's) on
 held-out frames, grounding (the same comparison on the world's vision-language answers), the
 replay of its own training episodes (`tools/replay_check.py`: how many it acts out, and the share
-of their frames it answers whole) and a short closed loop. Appends one JSON line per evaluated
+of their frames it answers whole), the steering margin (`tools/action_direction.py`: whether its
+actions move towards the target and the container, the first sign of acting on what it sees) and
+a short closed loop. Appends one JSON line per evaluated
 step to `RUN/progress.jsonl` and prints the table of all of them; steps already there are
 skipped, so it can be re-run while the run trains.
 
@@ -57,13 +59,27 @@ def replay(run: str, step: int, data_root: str, episodes: int, out: str) -> dict
             "replay_whole_action": summary["on_path"]["whole_action"]}
 
 
+def steering(run: str, step: int, data_root: str, episodes: int) -> dict:
+    """`tools/action_direction.py` on the first `episodes` training episodes: {"steering_margin":
+    P(label's way) - P(other way) over the x and y labels of the approach and the carry, with each
+    frame's own image, "steering_margin_other_image": the same with another frame's}."""
+    if episodes <= 0:
+        return {}
+    command = [sys.executable, os.path.join(ROOT, "tools", "action_direction.py"), f"--checkpoint={run}",
+               f"--step={step}", f"--data_root={data_root}", f"--episodes={episodes}", "--json"]
+    lines = subprocess.run(command, check=True, capture_output=True, text=True).stdout.strip().splitlines()
+    summary = json.loads(lines[-1])["steering"]
+    return {"steering_margin": summary["margin"], "steering_margin_other_image": summary["margin_other_image"]}
+
+
 def evaluate(run: str, step: int, data_root: str, episodes: int, offline_episodes: int,
-             replay_episodes: int = 0) -> dict:
+             replay_episodes: int = 0, direction_episodes: int = 0) -> dict:
     out = os.path.join(run, "progress", str(step))
     common = [sys.executable, os.path.join(ROOT, "eval.py"), f"--checkpoint={run}", f"--step={step}"]
     subprocess.run(common + [f"--data_root={data_root}", f"--episodes={offline_episodes}",
                              f"--out={out}/offline"], check=True, stdout=subprocess.DEVNULL)
     replayed = replay(run, step, data_root, replay_episodes, f"{out}/replay")
+    steered = steering(run, step, data_root, direction_episodes)
     subprocess.run(common + ["--closed_loop", "--suites=in_distribution", "--view=train", f"--episodes={episodes}",
                              f"--out={out}/closed_loop"], check=True, stdout=subprocess.DEVNULL)
     with open(os.path.join(out, "offline", "report.json")) as f:
@@ -79,7 +95,7 @@ def evaluate(run: str, step: int, data_root: str, episodes: int, offline_episode
             "vlm_loss_increase": metrics.get("vlm_image_reliance", {}).get("loss_increase"),
             "success": cell["successes"], "episodes": cell["episodes"], "wilson_95": cell["wilson_95"],
             "grasp_rate": cell.get("grasp_rate"), "closest_approach_m": cell.get("median_min_target_distance_m"),
-            **replayed}
+            **replayed, **steered}
 
 
 def replay_cell(record: dict) -> str:
@@ -87,6 +103,14 @@ def replay_cell(record: dict) -> str:
     if "replay_success" not in record:
         return "-"
     return f"{record['replay_success']}/{record['replay_episodes']} ({record['replay_whole_action']:.3f})"
+
+
+def steering_cell(record: dict) -> str:
+    """The steering column, e.g. "+0.121 (-0.013)" (with another frame's image in brackets); "-"
+    for a record made without it."""
+    if record.get("steering_margin") is None:
+        return "-"
+    return f"{record['steering_margin']:+.3f} ({record['steering_margin_other_image']:+.3f})"
 
 
 def main(argv=None) -> int:
@@ -98,6 +122,8 @@ def main(argv=None) -> int:
     parser.add_argument("--offline_episodes", type=int, default=4, help="held-out episodes of the offline eval")
     parser.add_argument("--replay_episodes", type=int, default=8,
                         help="training episodes replayed (tools/replay_check.py); 0 skips the replay")
+    parser.add_argument("--direction_episodes", type=int, default=8,
+                        help="training episodes for the steering margin (tools/action_direction.py); 0 skips it")
     args = parser.parse_args(argv)
     path = os.path.join(args.run, "progress.jsonl")
     done = []
@@ -115,18 +141,19 @@ def main(argv=None) -> int:
     for step in wanted:
         if any(record["step"] == step for record in done):
             continue
-        record = evaluate(args.run, step, args.data_root, args.episodes, args.offline_episodes, args.replay_episodes)
+        record = evaluate(args.run, step, args.data_root, args.episodes, args.offline_episodes, args.replay_episodes,
+                          args.direction_episodes)
         with open(path, "a") as f:
             f.write(json.dumps(record) + "\n")
         done.append(record)
     print("step   loss    action acc  image reliance  loss increase  grounding (loss increase)  replay (whole frames)  "
-          "closed loop (in_distribution)  grasps  closest")
+          "steering (other image)  closed loop (in_distribution)  grasps  closest")
     for r in sorted(done, key=lambda r: r["step"]):
         fmt = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
         print(f"{r['step']:<6} {fmt(r['loss'], '.3f'):<7} {fmt(r['action_accuracy'], '.3f'):<11} "
               f"{fmt(r['action_reliance'], '+.3f'):<15} {fmt(r['action_loss_increase'], '+.3f'):<14} "
               f"{fmt(r.get('vlm_reliance'), '+.3f') + ' (' + fmt(r.get('vlm_loss_increase'), '+.3f') + ')':<26} "
-              f"{replay_cell(r):<22} "
+              f"{replay_cell(r):<22} {steering_cell(r):<23} "
               f"{r['success']}/{r['episodes']} [{r['wilson_95'][0]:.2f}, {r['wilson_95'][1]:.2f}]"
               f"{'':<13} {fmt(r.get('grasp_rate'), '.2f'):<7} "
               + ("-" if r.get("closest_approach_m") is None else f"{100 * r['closest_approach_m']:.1f} cm"))
