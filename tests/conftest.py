@@ -38,8 +38,8 @@ def world_words_tokenizer(tmp_path_factory):
     from ecot_jax.text.tokenizer import train_tiny_tokenizer
     from ecot_jax.training.tower_targets import COLOUR_CLASSES, KIND_CLASSES
 
-    texts = [f"the {colour} {kind} on the table near the gripper" for colour in COLOUR_CLASSES[2:]
-             for kind in KIND_CLASSES[2:]] * 10
+    texts = [f"the {colour} {kind} on the table near the gripper; open gripper, close gripper"
+             for colour in COLOUR_CLASSES[2:] for kind in KIND_CLASSES[2:]] * 10
     return train_tiny_tokenizer(texts, tmp_path_factory.mktemp("world_words") / "tokenizer")
 
 

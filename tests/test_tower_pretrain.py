@@ -32,9 +32,9 @@ def test_cells_name_what_covers_them_and_small_objects_beat_the_table():
 
 
 def test_renders_are_deterministic_and_labelled_at_the_model_size():
-    images, colours, kinds, tool_points = tower_targets.render_frames(6, seed=3, image_size=56, grid=8)
-    again, colours_again, _, _ = tower_targets.render_frames(6, seed=3, image_size=56, grid=8)
-    other, _, _, _ = tower_targets.render_frames(6, seed=4, image_size=56, grid=8)
+    images, colours, kinds, tool_points, openings, holding = tower_targets.render_frames(6, seed=3, image_size=56, grid=8)
+    again, colours_again, *_ = tower_targets.render_frames(6, seed=3, image_size=56, grid=8)
+    other, *_ = tower_targets.render_frames(6, seed=4, image_size=56, grid=8)
     assert images.shape == (6, 56, 56, 3) and images.dtype == np.uint8
     assert colours.shape == kinds.shape == (6, 8, 8)
     np.testing.assert_array_equal(images, again)
@@ -51,6 +51,11 @@ def test_renders_are_deterministic_and_labelled_at_the_model_size():
         if len(rows):
             nearest = np.hypot(columns * 7 + 3.5 - tool_points[frame, 0], rows * 7 + 3.5 - tool_points[frame, 1]).min()
             assert nearest < 14, (frame, nearest)
+    # The gripper's state: an opening in [0, 1]; a held object is drawn in the fingers (the
+    # opening a held object leaves is its width, never fully open).
+    assert openings.shape == holding.shape == (6,) and ((openings >= 0) & (openings <= 1)).all()
+    many = tower_targets.render_frames(30, seed=5, image_size=56, grid=8)
+    assert 0 < many.holding.sum() < 30 and (many.openings[many.holding] < 1).all()
 
 
 def test_the_stage_trains_the_towers_only_and_learns(random_checkpoint_dir):

@@ -54,6 +54,25 @@ def test_the_tool_aligns_the_projector_and_keeps_the_rest(load_tool, random_chec
         tool.main(["--init", str(random_checkpoint_dir), "--out", str(out)])   # --out exists
 
 
+def test_with_the_gripper_state_every_token_also_says_whether_it_holds(load_tool, random_checkpoint_dir,
+                                                                     world_words_tokenizer, small_synthetic_world,
+                                                                     tmp_path):
+    from transformers import AutoTokenizer
+
+    # the synthetic world's own tokenizer has the state words as single tokens, as the stage needs
+    world = AutoTokenizer.from_pretrained(f"{small_synthetic_world}/tokenizer")
+    assert word_align.word_ids(world, word_align.GRIPPER_STATE_WORDS).shape == (2,)
+    out = tmp_path / "aligned_state"
+    assert load_tool("word_align_probe").main([
+        "--init", str(random_checkpoint_dir), "--tokenizer", str(world_words_tokenizer), "--out", str(out),
+        "--frames", "24", "--steps", "60", "--batch", "8", "--learning_rate", "3e-3", "--gripper_state", "true"]) == 0
+    record = json.loads((out / "word_align.json").read_text())
+    assert record["settings"]["gripper_state"] is True
+    before, after = record["before"], record["after"]
+    assert {"holding", "opening_quarter"} <= set(after) and after["where_loss"] < before["where_loss"]
+    assert after["word_loss"] < 0.5 * before["word_loss"]
+
+
 def test_a_config_stage_without_a_tokenizer_says_so(random_checkpoint_dir, tmp_path):
     from ecot_jax.training import config_defaults
 

@@ -90,8 +90,8 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     per_side, cells = size // patch, (patch // CELL_PIXELS) ** 2
     held_out = max(min(256, settings.frames), settings.frames // 10)
     with tqdm(total=settings.frames + held_out, desc="render", unit="frame", disable=not progress) as bar:
-        images, colours, kinds, tool_points = render_frames(settings.frames + held_out, settings.seed, size,
-                                                            size // CELL_PIXELS, progress=lambda: bar.update(1))
+        images, colours, kinds, tool_points, _, _ = render_frames(settings.frames + held_out, settings.seed, size,
+                                                                  size // CELL_PIXELS, progress=lambda: bar.update(1))
     grid = size // CELL_PIXELS
     summary = scene_map(colours, kinds, per_side)                             # bool[N, M, P]
     gripper_cell = np.clip(np.floor(tool_points / CELL_PIXELS), 0, grid - 1).astype(np.int32)  # [N, 2] (u, v)

@@ -14,6 +14,7 @@ gripper is placed anywhere over the workspace, open or closed, sometimes holding
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -49,8 +50,9 @@ def _camera(rng: np.random.Generator):
     return cameras.taco_static_camera(rng)
 
 
-def _gripper(rng: np.random.Generator, objects) -> tuple[GripperPose, list]:
-    """A gripper pose over the workspace; a third of the time it holds a pickable object."""
+def _gripper(rng: np.random.Generator, objects) -> tuple[GripperPose, list, bool]:
+    """(a gripper pose over the workspace, the objects, whether it holds one): a third of the time
+    it holds a pickable object, moved into its fingers."""
     pickable = [i for i, o in enumerate(objects) if not o.is_container]
     x = rng.uniform(WORKSPACE_X[0] - 0.04, WORKSPACE_X[1] + 0.04)
     y = rng.uniform(WORKSPACE_Y[0] - 0.04, WORKSPACE_Y[1] + 0.04)
@@ -63,8 +65,8 @@ def _gripper(rng: np.random.Generator, objects) -> tuple[GripperPose, list]:
         objects = list(objects)
         objects[index] = held.moved_to((x, y, z - KIND_HEIGHT[held.kind] / 2))
         opening = hold_opening(held)
-        return GripperPose((x, y, z), yaw, float(np.clip(opening, 0.0, 1.0))), objects
-    return GripperPose((x, y, z), yaw, float(rng.uniform(0.0, 1.0))), list(objects)
+        return GripperPose((x, y, z), yaw, float(np.clip(opening, 0.0, 1.0))), objects, True
+    return GripperPose((x, y, z), yaw, float(rng.uniform(0.0, 1.0))), list(objects), False
 
 
 def cell_classes(labels: np.ndarray, objects, grid: int) -> tuple[np.ndarray, np.ndarray]:
@@ -91,20 +93,29 @@ def cell_classes(labels: np.ndarray, objects, grid: int) -> tuple[np.ndarray, np
     return colour_of[winner], kind_of[winner]
 
 
-def render_frames(count: int, seed: int, image_size: int, grid: int, progress=None):
-    """`count` rendered training scenes: (images uint8[N, S, S, 3] at the model's size, colour
-    classes uint8[N, grid, grid], kind classes uint8[N, grid, grid], the gripper's tool point in
-    the model's pixels f32[N, 2] as (u = column, v = row))."""
+class Renders(NamedTuple):
+    """`render_frames`' output: N rendered training scenes at the model's size S."""
+
+    images: np.ndarray          # uint8[N, S, S, 3]
+    colours: np.ndarray         # uint8[N, grid, grid] colour class of each cell
+    kinds: np.ndarray           # uint8[N, grid, grid] kind class of each cell
+    tool_points: np.ndarray     # f32[N, 2] the gripper's tool point in the model's pixels (u = column, v = row)
+    openings: np.ndarray        # f32[N] the gripper's opening (0 closed .. 1 open)
+    holding: np.ndarray         # bool[N] whether it holds an object
+
+
+def render_frames(count: int, seed: int, image_size: int, grid: int, progress=None) -> Renders:
+    """`count` rendered training scenes with their per-cell classes and the gripper's state."""
     from PIL import Image
 
     from ecot_jax.image_resize import resize_frames
 
     rng = np.random.default_rng([int(seed), 11])
-    images, colours, kinds, tool_points = [], [], [], []
+    images, colours, kinds, tool_points, openings, holding = [], [], [], [], [], []
     for _ in range(count):
         scene = training_scene(rng)
         camera = _camera(rng)
-        gripper, objects = _gripper(rng, scene.objects)
+        gripper, objects, held = _gripper(rng, scene.objects)
         view = render_view(camera, objects, gripper, labels=True)
         images.append(resize_frames(view.image, image_size))
         labels = np.asarray(Image.fromarray(view.labels).resize((image_size, image_size), Image.NEAREST))
@@ -114,9 +125,12 @@ def render_frames(count: int, seed: int, image_size: int, grid: int, progress=No
         height, width = view.image.shape[:2]
         scale = np.array([image_size / width, image_size / height])
         tool_points.append(camera.project(np.array(gripper.position))[0] * scale)
+        openings.append(gripper.opening)
+        holding.append(held)
         if progress is not None:
             progress()
-    return np.stack(images), np.stack(colours), np.stack(kinds), np.stack(tool_points).astype(np.float32)
+    return Renders(np.stack(images), np.stack(colours), np.stack(kinds), np.stack(tool_points).astype(np.float32),
+                   np.asarray(openings, np.float32), np.asarray(holding, bool))
 
 
 def scene_map(colours: np.ndarray, kinds: np.ndarray, per_side: int) -> np.ndarray:

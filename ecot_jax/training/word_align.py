@@ -12,7 +12,10 @@ after the language stage (`training.language_stage`), whose LLM has learned to f
 scene written as text, the question's `ball` meets an image token it already knows. With
 `where_weight > 0` a linear head must also read off each projected token where its patch is and
 where the gripper is from it (the vision stage's "where" targets), so the tokens keep what a policy
-needs to move the gripper. A config with `config.word_align.steps > 0` runs it at start
+needs to move the gripper. With `gripper_state` the gripper's cells are half `gripper`, half
+`open` or `close`, and the head also reads off every token whether the gripper holds an object and
+how open it is: a one-frame policy tells descending to an object from lifting it only by that. A
+config with `config.word_align.steps > 0` runs it at start
 (`ensure_word_align`), cached under `DATA_ROOT/checkpoints/`.
 
 Measured on the probe world (docs/results.md, "The mini-OpenVLA base"): after both stages and 500
@@ -43,9 +46,16 @@ class AlignSettings:
     seed: int = 3
     where_weight: float = 1.0   # 0: words only
     fresh_projector: bool = True
+    # The gripper's state in the tokens: its cells' words become half "gripper", half "open" (open
+    # and empty) or "close", and the `where` head also reads off every token whether the gripper
+    # holds an object and its opening (in quarters), as it reads where the gripper is.
+    gripper_state: bool = False
 
 
 BACKGROUND_WORD = "table"
+GRIPPER_STATE_WORDS = ("open", "close")
+OPEN_AT = 0.9                   # an empty gripper at least this open is "open" (the expert approaches fully open)
+OPENING_BINS = 4
 
 
 def word_ids(tokenizer, words) -> np.ndarray:
@@ -100,6 +110,33 @@ def majority(classes: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.where(counts.max(-1) > 0, counts.argmax(-1), 0)
 
 
+def gripper_state_classes(colours: np.ndarray, openings: np.ndarray, holding: np.ndarray) -> np.ndarray:
+    """Cell colour classes uint8[N, G, G] -> the same with the gripper's cells given its state's
+    class: `len(COLOUR_CLASSES)` ("open": at least OPEN_AT open and empty) or one more ("close").
+
+    >>> from ecot_jax.training.tower_targets import COLOUR_CLASSES
+    >>> cells = np.array([[[1, 3]], [[1, 0]], [[1, 1]]], np.uint8)          # class 1: the gripper
+    >>> out = gripper_state_classes(cells, np.array([1.0, 0.5, 1.0]), np.array([False, False, True]))
+    >>> len(COLOUR_CLASSES), out.tolist()   # frame 0 open, 1 half closed, 2 holding; other cells kept
+    (8, [[[8, 3]], [[9, 0]], [[9, 9]]])
+    """
+    from ecot_jax.training.tower_targets import COLOUR_CLASSES, colour_class
+
+    is_open = (np.asarray(openings) >= OPEN_AT) & ~np.asarray(holding, bool)
+    state = np.where(is_open, len(COLOUR_CLASSES), len(COLOUR_CLASSES) + 1)[:, None, None]
+    return np.where(colours == colour_class("gripper"), state, colours).astype(np.uint8)
+
+
+def gripper_state_targets(openings: np.ndarray, holding: np.ndarray) -> np.ndarray:
+    """int32[N, 2]: (holds an object, its opening's quarter 0..OPENING_BINS - 1) per frame.
+
+    >>> gripper_state_targets(np.array([0.0, 0.3, 1.0]), np.array([False, True, False])).tolist()
+    [[0, 0], [1, 1], [0, 3]]
+    """
+    quarter = np.clip(np.floor(np.asarray(openings) * OPENING_BINS), 0, OPENING_BINS - 1)
+    return np.stack([np.asarray(holding, np.int32), quarter.astype(np.int32)], -1)
+
+
 def fresh_projector(model_config, features: np.ndarray, seed: int) -> dict:
     """A new projector for `features` f32[B, P, Dv]: Flax's init with its first layer divided by the
     features' rms (the towers' tokens are ~100 in norm) and its last by sqrt(width), so its tokens
@@ -136,19 +173,28 @@ def align_projector(params: dict, meta, tokenizer, settings: AlignSettings, log=
     tower = cfg.dino or cfg.siglip
     size, per_side = tower.image_size, tower.image_size // tower.patch_size
     # Class 0 ("none") maps to the background word; the cells it marks carry no weight anyway.
-    colour_words = word_ids(tokenizer, [BACKGROUND_WORD, "gripper"] + list(COLOUR_CLASSES[2:]))
+    state_words = list(GRIPPER_STATE_WORDS) if settings.gripper_state else []
+    colour_words = word_ids(tokenizer, [BACKGROUND_WORD, "gripper"] + list(COLOUR_CLASSES[2:]) + state_words)
     kind_words = word_ids(tokenizer, [BACKGROUND_WORD, "gripper"] + list(KIND_CLASSES[2:]))
     background = int(word_ids(tokenizer, [BACKGROUND_WORD])[0])
 
     held_out = max(min(256, settings.frames), settings.frames // 10)
     began = time.perf_counter()
-    images, colours, kinds, tool_points = render_frames(settings.frames + held_out, settings.seed, size, size // CELL_PIXELS)
+    renders = render_frames(settings.frames + held_out, settings.seed, size, size // CELL_PIXELS)
+    images, colours, kinds, tool_points = renders.images, renders.colours, renders.kinds, renders.tool_points
+    if settings.gripper_state:
+        colours = gripper_state_classes(colours, renders.openings, renders.holding)
     colours, kinds = patch_cells(colours, per_side), patch_cells(kinds, per_side)
     # Where each patch is and where the gripper is from it, as the vision stage's head reads them
     # off the towers' tokens (`where` below keeps them readable off the projected tokens too).
-    where = np.concatenate([np.broadcast_to(np.indices((per_side, per_side)).reshape(2, -1).T[None], (len(images), per_side ** 2, 2)),
-                            gripper_offsets(tool_points, tower.patch_size, per_side)], -1).astype(np.int32)  # [N, P, 4]
+    where = [np.broadcast_to(np.indices((per_side, per_side)).reshape(2, -1).T[None], (len(images), per_side ** 2, 2)),
+             gripper_offsets(tool_points, tower.patch_size, per_side)]
     where_classes = (per_side, per_side, 2 * per_side - 1, 2 * per_side - 1)    # row, column, offset u, offset v
+    if settings.gripper_state:
+        where.append(np.broadcast_to(gripper_state_targets(renders.openings, renders.holding)[:, None],
+                                     (len(images), per_side ** 2, 2)))
+        where_classes += (2, OPENING_BINS)                                       # holding, opening quarter
+    where = np.concatenate(where, -1).astype(np.int32)                           # [N, P, len(where_classes)]
     model = VLA(cfg)
     features = jax.jit(lambda p, x: model.apply({"params": p}, x, method=tower_tokens))
     tokens_in = np.concatenate([np.asarray(features(params, images[i:i + 64])) for i in range(0, len(images), 64)])
@@ -203,7 +249,7 @@ def align_projector(params: dict, meta, tokenizer, settings: AlignSettings, log=
         right, and how often row, column and the gripper's offset (both axes) read right."""
         tokens = jax.jit(project)(train["projector"], tokens_in[held])             # [H, P, D]
         out = np.asarray(tokens)
-        colour_scores = out @ embeddings[colour_words[2:]].T                      # object colours only
+        colour_scores = out @ embeddings[colour_words[2:len(COLOUR_CLASSES)]].T   # object colours only
         kind_scores = out @ embeddings[kind_words[2:]].T
         occupied = (colours[held] > 1) & (kinds[held] > 1)                        # object cells, not the gripper
         has_object = occupied.any(-1)                                              # [H, P]
@@ -215,7 +261,9 @@ def align_projector(params: dict, meta, tokenizer, settings: AlignSettings, log=
                 "colour_word_accuracy": float((colour_scores.argmax(-1) + 2 == colour_major)[has_object].mean()),
                 "kind_word_accuracy": float((kind_scores.argmax(-1) + 2 == kind_major)[has_object].mean()),
                 "row": float(right[..., 0].mean()), "column": float(right[..., 1].mean()),
-                "gripper_offset": float((right[..., 2] & right[..., 3]).mean())}
+                "gripper_offset": float((right[..., 2] & right[..., 3]).mean()),
+                **({"holding": float(right[..., 4].mean()), "opening_quarter": float(right[..., 5].mean())}
+                   if settings.gripper_state else {})}
 
     before = held_out_report(train)
     log(f"word align, before: {before}")
