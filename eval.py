@@ -64,6 +64,8 @@ flags.DEFINE_enum("view", "train", ["train", "ood", "both"], "Closed loop: camer
 flags.DEFINE_enum("reuse", "every_step", reuse_mode_names(),
                   "Closed loop: reasoning reuse mode (speculative: lossless draft verification of the previous chain).")
 flags.DEFINE_integer("freeze_every", 5, "Closed loop, --reuse=freeze: steps between full chains.")
+flags.DEFINE_boolean("constrain_actions", True, "Closed loop: once a chain's ACTION: is out, decode only action tokens "
+                     "until all seven are (--noconstrain_actions: the model's answer as it is, as the reference reads it).")
 flags.DEFINE_enum("oracle_reasoning", None, ["chain", "high_level"],
                   "Closed loop, tabletop only: force the true chain of each state (the synthetic data's) into the "
                   "policy every step (--compare's checkpoint too). chain: it writes only the action; high_level: it "
@@ -105,6 +107,7 @@ def _closed_loop() -> int:
         checkpoint=FLAGS.checkpoint, env=FLAGS.env, policy=FLAGS.policy, suites=FLAGS.suites,
         episodes=50 if FLAGS.episodes is None else FLAGS.episodes, out=FLAGS.out, view=FLAGS.view,
         reasoning=FLAGS.reuse, freeze_every=FLAGS.freeze_every, batch=FLAGS.batch, compare=FLAGS.compare,
+        constrain_actions=FLAGS.constrain_actions,
         unnorm_key=FLAGS.unnorm_key, max_new_tokens=FLAGS.max_new_tokens, dtype=FLAGS.dtype, step=FLAGS.step,
         first_seed=FLAGS.seed, max_steps=FLAGS.max_steps, oracle_reasoning=FLAGS.oracle_reasoning,
         gif_episodes=2 if FLAGS.gif_episodes is None else FLAGS.gif_episodes)

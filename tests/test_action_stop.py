@@ -114,3 +114,61 @@ def test_timings_count_the_tokens_decoded(demo_base_policy):
     out = policy.step(examples[0].image, examples[0].instruction)
     assert out.timings["tokens"] == len(out.generation.generated_ids) == policy.generator.last_sample.lengths[0]
     assert out.generation.generated_ids[-1] != policy.generator.sampler.eos_id
+
+
+@dataclasses.dataclass(frozen=True)
+class GreedyPreferringEos:
+    """Greedy with EOS made the choice wherever it is allowed: a model that ends its answer at once."""
+
+    eos_id: int
+
+    def __call__(self, logits, rng):
+        return Greedy()(logits.at[..., self.eos_id].add(1e4), rng)
+
+    def probs(self, logits):
+        return Greedy().probs(logits.at[..., self.eos_id].add(1e4))
+
+
+def test_constrained_decoding_finishes_the_action_the_model_would_end_early(demo_base_policy):
+    greedy = demo_base_policy.generator
+    sampler = Sampler(greedy.sampler.model, greedy.sampler.params, max_new_tokens=BUDGET,
+                      rule=GreedyPreferringEos(greedy.sampler.eos_id))
+    make = lambda constrained: ChainGenerator(sampler, greedy.tokenizer, prompt_style=greedy.batcher.prompt_style,  # noqa: E731
+                                              chain_layout=greedy.chain_layout, constrain_actions=constrained)
+    free, constrained = make(False), make(True)
+    _, examples = demo_checkpoint()
+    image, instruction = examples[0].image[None], [examples[0].instruction]
+    prefix = [examples[0].chain + " ACTION:"]
+    [early] = free.generate(image, instruction, prefix)
+    assert not early.action_valid and early.generated_ids.tolist() == [greedy.sampler.eos_id]
+    [want] = greedy.generate(image, instruction, prefix)        # the model's own greedy action
+    [got] = constrained.generate(image, instruction, prefix)
+    [got_drafted] = constrained.generate(image, instruction, prefix, drafts=[list(want.generated_ids)], draft_chunk=4)
+    for answer in (got, got_drafted):
+        assert answer.action_valid and ends_at_the_action(constrained, answer)
+        np.testing.assert_array_equal(answer.generated_ids, want.generated_ids)
+    assert got.overruled == 0          # EOS was the rule's choice, never the model's own
+    # Before the marker nothing is constrained: the rule's EOS ends a fresh answer at once.
+    [fresh] = constrained.generate(image, instruction, [constrained.full_prefix])
+    assert fresh.generated_ids.tolist() == [greedy.sampler.eos_id] and not fresh.action_valid
+
+
+def test_constrained_decoding_counts_the_tokens_it_chose_over_the_models_own(random_checkpoint_dir):
+    from ecot_jax.inference.policy import load_generator
+
+    free, _ = load_generator(random_checkpoint_dir, max_new_tokens=24)
+    constrained, _ = load_generator(random_checkpoint_dir, max_new_tokens=24, constrain_actions=True)
+    images = np.random.default_rng(0).integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+    instructions, prefixes = ["pick up the ball", "open the drawer"], ["TASK: x. ACTION:"] * 2
+    garbage = free.generate(images, instructions, prefixes)
+    answers = constrained.generate(images, instructions, prefixes)
+    tokens = constrained.action_tokenizer
+    for before, after in zip(garbage, answers):
+        ids = after.generated_ids.tolist()
+        assert after.action_valid and after.finished and len(ids) in (7, 8)
+        assert all(tokens.first_id <= i <= tokens.last_id for i in ids[-7:])
+        assert ids[:-7] in ([], [constrained.batcher.space_id])
+        # the random model's own tokens are mostly not actions: each one overruled is counted
+        own_non_actions = sum(not tokens.first_id <= i <= tokens.last_id for i in before.generated_ids[:len(ids)])
+        assert after.overruled >= 1 and not before.action_valid and own_non_actions >= 1
+    assert constrained.last_sample.overruled.tolist() == [a.overruled for a in answers]

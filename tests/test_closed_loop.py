@@ -207,6 +207,26 @@ def test_chain_parse_failures_are_counted_over_the_steps_whose_policy_says():
         sum(r.chain_parse_failures for r in far) / sum(r.steps for r in far))
 
 
+class SometimesConstrained(NoisyExpert):
+    """Says constrained decoding finished its action (two tokens overruled) at every third step."""
+
+    def act(self, slots, observations):
+        acts = super().act(slots, observations)
+        return [dataclasses.replace(act, timings={"overruled": 2.0 if self.envs[slot].steps % 3 == 0 else 0.0})
+                for slot, act in zip(slots, acts)]
+
+
+def test_constrained_steps_are_counted_apart_from_invalid_ones():
+    specs = toy_specs(["near"], ["train"], 3)
+    result = run_closed_loop(specs, ToyReachEnv, SometimesConstrained, batch=2, progress=False)
+    for record in result.records:  # the steps 0, 3, 6, ... of each episode
+        assert record.constrained_steps == -(-record.steps // 3) and record.invalid_actions == 0
+    summary = result.summaries["near"]["train"]
+    assert summary["constrained_step_rate"] == pytest.approx(
+        sum(r.constrained_steps for r in result.records) / sum(r.steps for r in result.records))
+    assert summary["invalid_action_rate"] == 0.0
+
+
 def test_an_interrupted_run_keeps_its_finished_episodes_and_resumes(tmp_path):
     """Ctrl-C mid-run: the finished episodes are in OUT/episodes.jsonl; the same run again runs
     only the rest and ends with the same outcomes; another run into that OUT is refused."""

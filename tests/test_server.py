@@ -274,6 +274,8 @@ def test_cli_user_errors_are_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
     assert "server: error: checkpoint directory" in err and "Traceback" not in err
     monkeypatch.setenv("ECOT_SERVER_TOKEN", "from-env")
     assert build_parser().parse_args(["--checkpoint", "x"]).token == "from-env"
+    assert build_parser().parse_args(["--checkpoint", "x"]).constrain_actions is True   # a robot gets its action
+    assert build_parser().parse_args(["--checkpoint", "x", "--no-constrain_actions"]).constrain_actions is False
     assert main(["--checkpoint", str(tmp_path), "--max_batch", "0"]) == 2
     assert "--max_batch must be >= 1" in capsys.readouterr().err
 

@@ -17,6 +17,14 @@ at once:
 
 An action-only layout (OpenVLA's, no tag) has an empty marker: counting starts at the first token.
 
+With `constrained=True` the same states also decide what may come next (`constrain`): once the
+marker is out and until the action is complete, only action ids (and, right after the marker,
+`spacer`, the `▁` training puts before the actions) can be chosen, EOS included among the
+excluded. A model that writes six action tokens and EOS, or text after its ` ACTION:`, then still
+gives a complete action; the chain before the marker is the model's own. The reference
+(OpenVLA's `predict_action`, ECoT's `get_action`) does not constrain: it reads whatever seven ids
+come last, clipped into the bins.
+
 >>> stop = ActionStop(marker=(7, 8), first_id=100, last_id=199, dims=3)
 >>> stop.start([5, 7, 8]), stop.final          # a forced prefix ending in the marker
 (2, 5)
@@ -44,6 +52,8 @@ class ActionStop:
     first_id: int
     last_id: int
     dims: int = 7
+    constrained: bool = False
+    spacer: int = -1           # the `▁` id allowed right after the marker (-1: none)
 
     def __post_init__(self):
         if self.dims < 1:
@@ -110,3 +120,23 @@ class ActionStop:
 
     def done(self, state):
         return state >= self.final
+
+    def constrain(self, state, logits):
+        """Traced: the logits the next token is chosen from, `f[B, V]`, given the rows' `state:
+        int32[B]`: unchanged unless `constrained`; then, for rows inside their action (the marker
+        out, fewer than `dims` action ids after it), -inf on every id but the action ids (and
+        `spacer` while no action id has come).
+
+        >>> stop = ActionStop(marker=(1,), first_id=4, last_id=5, dims=2, constrained=True, spacer=3)
+        >>> logits = jnp.zeros((4, 6))
+        >>> jnp.isfinite(stop.constrain(jnp.array([0, 1, 2, 3]), logits)).astype(int).tolist()
+        [[1, 1, 1, 1, 1, 1], [0, 0, 0, 1, 1, 1], [0, 0, 0, 0, 1, 1], [1, 1, 1, 1, 1, 1]]
+        """
+        if not self.constrained:
+            return logits
+        k = len(self.marker)
+        ids = jnp.arange(logits.shape[-1])
+        action = (ids >= self.first_id) & (ids <= self.last_id)
+        allowed = jnp.where((state == k)[:, None], (action | (ids == self.spacer))[None], action[None])
+        inside = (state >= k) & (state < self.final)
+        return jnp.where(inside[:, None] & ~allowed, -jnp.inf, logits)

@@ -114,6 +114,9 @@ class Generation:
     action_valid: bool  # 7 action ids end the answer (before its EOS, if any)
     finished: bool  # the answer ended within the token budget: its action is complete, or EOS came
     problems: tuple[str, ...]  # why the action is invalid, plus the chain parser's problems
+    # tokens where constrained action decoding excluded the model's own most likely token (0
+    # unconstrained, or where the decode strategy does not count them)
+    overruled: int = 0
 
     @property
     def num_tokens(self) -> int:
@@ -152,7 +155,7 @@ class ChainGenerator:
     """Batched generation of robot answers with a `Sampler` and the checkpoint's tokenizer."""
 
     def __init__(self, sampler: Sampler, tokenizer, *, prompt_style: str, chain_layout: str,
-                 eos_in_action: bool = False):
+                 eos_in_action: bool = False, constrain_actions: bool = False):
         self.sampler = sampler
         self.tokenizer = tokenizer
         self.action_tokenizer = ActionTokenizer.for_tokenizer(tokenizer)
@@ -162,17 +165,23 @@ class ChainGenerator:
         self.batcher = TokenBatcher(tokenizer, max_len=1 << 20, prompt_style=prompt_style,
                                     action_tokenizer=self.action_tokenizer, action_tag=self.reasoning)
         self.eos_in_action = eos_in_action
+        if eos_in_action and constrain_actions:
+            raise ValueError("ChainGenerator: constrain_actions needs the stop-at-action rule, which the reference's "
+                             "EOS-in-action reading (eos_in_action=True) turns off")
+        self.constrain_actions = constrain_actions
         # The reference's EOS-in-action reading needs the EOS, so it decodes past the action.
         self.stop = None if eos_in_action else ActionStop(
             marker=self.batcher.action_marker_ids(), first_id=self.action_tokenizer.first_id,
-            last_id=self.action_tokenizer.last_id, dims=ACTION_DIM)
+            last_id=self.action_tokenizer.last_id, dims=ACTION_DIM, constrained=constrain_actions,
+            spacer=self.batcher.space_id)
         self.image_size = int(sampler.model.config.image_size)
 
     def second_instance(self) -> "ChainGenerator":
         """Another generator on the same `Sampler` (its compiled programs are thread-safe), for the
         async mode's background thread; per-call state (`last_sample`) is its own."""
         return ChainGenerator(self.sampler, self.tokenizer, prompt_style=self.batcher.prompt_style,
-                              chain_layout=self.chain_layout, eos_in_action=self.eos_in_action)
+                              chain_layout=self.chain_layout, eos_in_action=self.eos_in_action,
+                              constrain_actions=self.constrain_actions)
 
     @property
     def full_prefix(self) -> str:
@@ -229,7 +238,10 @@ class ChainGenerator:
         self.last_sample = out
         results = []
         for row, (prefix_ids, prefix) in enumerate(zip(forced, prefixes)):
-            results.append(self.decode_generation(prefix, prefix_ids, out.row(row), bool(out.finished[row])))
+            generation = self.decode_generation(prefix, prefix_ids, out.row(row), bool(out.finished[row]))
+            if out.overruled is not None and out.overruled[row]:
+                generation = dataclasses.replace(generation, overruled=int(out.overruled[row]))
+            results.append(generation)
         return results
 
     def decode_generation(self, prefix: str, prefix_ids: Sequence[int], generated: Sequence[int],

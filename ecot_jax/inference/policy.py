@@ -257,6 +257,8 @@ class ECoTPolicy:
                      # A strategy's counts (speculative decoding: model calls of the whole batch, draft
                      # tokens it accepted), where it reports them.
                      **({} if sample.passes is None else {"passes": float(sample.passes)}),
+                     # Constrained action decoding: the tokens it chose over the model's own.
+                     **({"overruled": float(generation.overruled)} if self.generator.constrain_actions else {}),
                      **({} if sample.draft_accepted is None else
                         {"draft_accepted": float(sample.draft_accepted.sum())})},
             generation=generation,
@@ -277,7 +279,8 @@ def resolve_compute_dtype(dtype: str | None) -> str | None:
 
 
 def load_generator(directory, *, step=None, rule: SamplingRule = Greedy(), max_new_tokens: int | None = None,
-                   dtype: str | None = None, eos_in_action: bool = False) -> tuple[ChainGenerator, CheckpointMeta]:
+                   dtype: str | None = None, eos_in_action: bool = False,
+                   constrain_actions: bool = False) -> tuple[ChainGenerator, CheckpointMeta]:
     """A `ChainGenerator` (model, params on device, tokenizer, prompt style, layout) and the typed meta
     of the newest intact step (or `step`). `dtype`: a compute dtype override, "auto"
     (`resolve_compute_dtype`) or None (the checkpoint's); `max_new_tokens` None:
@@ -295,14 +298,15 @@ def load_generator(directory, *, step=None, rule: SamplingRule = Greedy(), max_n
     params = jax.device_put(params)
     sampler = Sampler(VLA(config), params, max_new_tokens=max_new_tokens, rule=rule)
     generator = ChainGenerator(sampler, tokenizer, prompt_style=meta.prompt_style,
-                               chain_layout=meta.chain_layout, eos_in_action=eos_in_action)
+                               chain_layout=meta.chain_layout, eos_in_action=eos_in_action,
+                               constrain_actions=constrain_actions)
     return generator, meta
 
 
 def load_policy(directory: str | os.PathLike, *, unnorm_key: str | None = None, dataset: str | None = None,
                 reuse: ReuseMode | str = EveryStep(), step: int | None = None, rule: SamplingRule = Greedy(),
                 max_new_tokens: int | None = None, dtype: str | None = None,
-                eos_in_action: bool = False) -> ECoTPolicy:
+                eos_in_action: bool = False, constrain_actions: bool = False) -> ECoTPolicy:
     """The one way to build an `ECoTPolicy` from a checkpoint directory (ours or an imported
     OpenVLA/ECoT one): the server, the offline evaluation and the closed loop all call it.
 
@@ -311,7 +315,9 @@ def load_policy(directory: str | os.PathLike, *, unnorm_key: str | None = None, 
     else its only dataset; else an error listing the keys), checked before anything runs.
     `reuse`: a mode, or its name in `decoding.REUSE_MODES`. `dtype`: a compute dtype, "auto"
     (float32 on CPU) or None (the checkpoint's); `max_new_tokens` None: the checkpoint's default
-    (the training row length with reasoning, 8 = 7 actions + EOS without). The checkpoint's
+    (the training row length with reasoning, 8 = 7 actions + EOS without). `constrain_actions`:
+    once its ` ACTION:` is out, the answer can only continue with action tokens until all seven
+    are (`ActionStop.constrain`; the reference does not constrain). The checkpoint's
     `CheckpointMeta` is `policy.meta`.
 
         policy = load_policy("ckpt/ecot-bridge", dataset="bridge_orig", reuse="freeze", dtype="auto")
@@ -321,7 +327,8 @@ def load_policy(directory: str | os.PathLike, *, unnorm_key: str | None = None, 
 
         reuse = reuse_mode(reuse)
     generator, meta = load_generator(directory, step=step, rule=rule, max_new_tokens=max_new_tokens,
-                                     dtype=dtype, eos_in_action=eos_in_action)
+                                     dtype=dtype, eos_in_action=eos_in_action,
+                                     constrain_actions=constrain_actions)
     where = f"checkpoint {directory}"
     key, _ = select_norm_stats(meta.norm_stats or {}, unnorm_key, where, dataset=dataset)
     return ECoTPolicy(generator, meta.norm_stats, reuse=reuse, unnorm_key=key, normalization=meta.normalization,

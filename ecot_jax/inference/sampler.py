@@ -108,6 +108,9 @@ class SampleOutput:
     passes: int | None = None  # model calls of a speculative decode (None: one per token)
     draft_accepted: np.ndarray | None = None  # int32[B]: draft tokens accepted (speculative decode)
     draft_proposed: np.ndarray | None = None  # int32[B]: draft tokens proposed (speculative decode)
+    # int32[B]: tokens where a constrained `ActionStop` excluded the model's own most likely token
+    # (None: the strategy does not count them)
+    overruled: np.ndarray | None = None
 
     def row(self, index: int) -> list[int]:
         return self.tokens[index, : self.lengths[index]].tolist()

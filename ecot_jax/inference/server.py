@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="reasoning reuse: speculative = lossless draft verification of the previous chain")
     add("--freeze_every", type=int, default=5, help="steps between full chains with --reuse freeze")
     add("--max_new_tokens", type=int, default=None)
+    add("--constrain_actions", action=argparse.BooleanOptionalAction, default=True,
+        help="once an answer's ACTION: is out, decode only action tokens until all seven are, so a robot gets "
+             "an action whenever the model reaches it (--no-constrain_actions: the answer as the model writes it)")
     add("--dtype", default="auto",
         help="compute dtype: auto = float32 on a CPU backend, else the checkpoint's (as the evals); or a dtype")
     add("--batch_window_ms", type=float, default=5.0, help="how long a batch waits for more requests")
@@ -102,7 +105,7 @@ def serve(args: argparse.Namespace) -> int:
     reuse = reuse_mode(args.reuse, freeze_every=args.freeze_every)
     check_port(args.host, args.port)  # before the checkpoint loads (minutes for a 7B)
     policy = load_policy(args.checkpoint, unnorm_key=args.unnorm_key, reuse=reuse,
-                                        max_new_tokens=args.max_new_tokens, dtype=args.dtype)
+                         max_new_tokens=args.max_new_tokens, dtype=args.dtype, constrain_actions=args.constrain_actions)
     try:
         with _port_errors(args.host, args.port):
             server = PolicyServer(policy, args.host, args.port, token=args.token,

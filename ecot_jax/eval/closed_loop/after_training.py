@@ -49,11 +49,12 @@ def closing_lines(report: dict, workdir: str) -> str:
     """What the final closed loop measured, against which bound, and what to expect.
 
     >>> print(closing_lines({"suites": {"in_distribution": {"train": {"episodes": 10, "successes": 0,
-    ...     "wilson_95": [0.0, 0.278], "invalid_action_rate": 0.0, "chain_parse_failure_rate": 0.125}}}},
+    ...     "wilson_95": [0.0, 0.278], "invalid_action_rate": 0.0, "chain_parse_failure_rate": 0.125,
+    ...     "constrained_step_rate": 0.25}}}},
     ...     "runs/x"))
     what this run measured (the main job's bounds: docs/results.md, "The main job"):
       chain parse failures   0.125 of the closed-loop steps' chains (bound < 0.1): NOT met
-      invalid actions        0.000 of the closed-loop steps (bound < 0.05): met
+      invalid actions        0.000 of the closed-loop steps (bound < 0.05): met (constrained decoding finished the model's action in 0.250 of the steps)
       closed-loop success    in_distribution 0/10 [0.00, 0.28]: expected at this size and step count; no policy trained on a CPU succeeds yet
     offline metrics on held-out frames (boxes, tags, action error): python eval.py --checkpoint=runs/x --out=runs/x/eval (about a minute)
     page: runs/x/closed_loop/index.html   GIFs with the chains: runs/x/closed_loop/gifs/
@@ -73,7 +74,11 @@ def closing_lines(report: dict, workdir: str) -> str:
                      f"(bound < {PARSE_FAILURE_BOUND}): {verdict}")
     if worst is not None:
         verdict = "met" if worst < INVALID_ACTION_BOUND else "NOT met"
-        lines.append(f"  invalid actions        {worst:.3f} of the closed-loop steps (bound < {INVALID_ACTION_BOUND}): {verdict}")
+        constrained = _worst(s.get("constrained_step_rate") for _, s in cells)
+        completed = "" if not constrained else \
+            f" (constrained decoding finished the model's action in {constrained:.3f} of the steps)"
+        lines.append(f"  invalid actions        {worst:.3f} of the closed-loop steps (bound < {INVALID_ACTION_BOUND}): "
+                     f"{verdict}{completed}")
     success = ", ".join(f"{name} {s['successes']}/{s['episodes']} " + "[{:.2f}, {:.2f}]".format(*s["wilson_95"])
                         for name, s in cells)
     expect = ("expected at this size and step count; no policy trained on a CPU succeeds yet" if successes == 0

@@ -40,6 +40,10 @@ class ClosedLoopSettings:
     compare: str | None = None  # a second checkpoint (or "expert"), run on the same seeds
     unnorm_key: str | None = None  # default: the world's dataset (bridge_orig) when the checkpoint has it
     max_new_tokens: int | None = None
+    # Once a chain's ` ACTION:` is out, only action tokens until all seven are (ActionStop.constrain):
+    # a robot gets an action whenever the model reaches its action; the steps where that overruled
+    # the model are counted (`constrained_step_rate`).
+    constrain_actions: bool = True
     dtype: str | None = "auto"  # float32 on CPU (inference.policy.resolve_compute_dtype)
     step: int | None = None
     first_seed: int = 0
@@ -73,7 +77,8 @@ def checkpoint_policy(directory: str, settings: ClosedLoopSettings):
         raise FileNotFoundError(f"checkpoint directory {directory} does not exist; train one with train.py "
                                 "or pass --policy=expert")
     policy = load_policy(directory, unnorm_key=settings.unnorm_key, dataset=WORLD_DATASET, reuse=_reuse(settings),
-                         step=settings.step, max_new_tokens=settings.max_new_tokens, dtype=settings.dtype)
+                         step=settings.step, max_new_tokens=settings.max_new_tokens, dtype=settings.dtype,
+                         constrain_actions=settings.constrain_actions)
     return LocalBatchPolicy(policy), policy.meta
 
 
@@ -139,7 +144,7 @@ def _run_policy(label: str, source: str | None, settings: ClosedLoopSettings, wo
                    "step": described.get("step"), "unnorm_key": described.get("unnorm_key"),
                    "reasoning": described.get("reasoning"), "freeze_every": settings.freeze_every,
                    "oracle_reasoning": described.get("oracle_reasoning"), "max_new_tokens": settings.max_new_tokens,
-                   "dtype": settings.dtype}
+                   "dtype": settings.dtype, "constrain_actions": settings.constrain_actions}
     try:
         result = run_closed_loop(specs, world.make_env, make_policy, batch=settings.batch, max_steps=settings.max_steps,
                                  gif_episodes=settings.gif_episodes, out_dir=out_dir, progress=settings.progress,

@@ -59,6 +59,7 @@ class EpisodeRecord:
     reason: str = ""            # the env's info["reason"] (END_REASONS), "timeout" at the runner's max_steps
     steps: int = 0
     invalid_actions: int = 0    # acts without a valid finite action (run as zero-motion steps)
+    constrained_steps: int = 0  # acts whose action constrained decoding completed (PolicyAct.timings["overruled"] > 0)
     tokens: int = 0             # tokens the policy generated over the episode
     chain_steps: int = 0        # steps whose act said whether its chain parses (PolicyAct.chain_parsed)
     chain_parse_failures: int = 0  # of those, chains that do not parse with every tag of the layout
@@ -265,6 +266,7 @@ def _run_view(specs, queue: deque, envs, policy, records, gif_indices, out_dir, 
             run.observation = observation
             record.steps += 1
             record.invalid_actions += int(not usable)
+            record.constrained_steps += int(act.timings.get("overruled", 0) > 0)
             record.tokens += int(act.tokens)
             if act.chain_parsed is not None:
                 record.chain_steps += 1

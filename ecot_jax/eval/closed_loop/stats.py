@@ -52,6 +52,8 @@ def summarize(records: Sequence[Mapping]) -> dict:
         "wilson_95": [low, high], "mean_steps": steps / n if n else 0.0,
         "failure_reasons": dict(sorted(reasons.items())),
         "invalid_action_rate": sum(int(r["invalid_actions"]) for r in records) / steps if steps else 0.0,
+        # Steps whose action constrained decoding completed (the model's own answer went elsewhere).
+        "constrained_step_rate": sum(int(r.get("constrained_steps", 0)) for r in records) / steps if steps else 0.0,
         "tokens_per_step": sum(int(r["tokens"]) for r in records) / steps if steps else 0.0,
         # Over the steps whose policy said (None: no reasoning, or a policy that does not say).
         "chain_parse_failure_rate": _ratio(sum(int(r.get("chain_parse_failures", 0)) for r in records),

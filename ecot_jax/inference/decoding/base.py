@@ -14,8 +14,9 @@ Contract of `decode` (traced inside `jax.jit`), for every strategy:
   distribution, `stats` a dict of arrays (empty for none);
 - a row ends at EOS, at its action's last token when `stop` (an `ActionStop`) is given (from
   `stop_states`, which may already be done: then it generates nothing), or at the budget;
-- tokens are chosen with `rule` (`Greedy`, `Temperature`, `TopP`); a lossless strategy keeps the
-  one-token loop's tokens for `Greedy` and its distribution when sampling.
+- tokens are chosen with `rule` (`Greedy`, `Temperature`, `TopP`) from the logits a constrained
+  `stop` leaves (`ActionStop.constrain`: only action ids inside the action); a lossless strategy
+  keeps the one-token loop's tokens for `Greedy` and its distribution when sampling.
 """
 
 from __future__ import annotations

@@ -8,6 +8,7 @@ from typing import Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ecot_jax.inference.decoding.base import DecodeStrategy, ModelCalls
 
@@ -22,6 +23,7 @@ class SamplingState:
     lengths: jax.Array  # int32[B]: generated tokens per row, EOS included
     done: jax.Array  # bool[B]: row emitted EOS, or its action is complete (`ActionStop`)
     stop_state: jax.Array  # int32[B]: the `ActionStop` automaton's state (0 without a stop rule)
+    overruled: jax.Array  # int32[B]: tokens where a constrained `ActionStop` excluded the model's most likely one
     logits: jax.Array  # f32[B, V]: the model's logits for the next token
     cache: Any  # KVCache
     rng: jax.Array
@@ -41,13 +43,17 @@ class OneToken(DecodeStrategy):
             lengths=jnp.zeros((batch,), jnp.int32),
             done=jnp.zeros((batch,), bool) if stop is None else stop.done(stop_states),
             stop_state=stop_states,
+            overruled=jnp.zeros((batch,), jnp.int32),
             logits=logits.astype(jnp.float32),
             cache=cache,
             rng=rng,
         )
 
         def body(s: SamplingState, window: int) -> SamplingState:
-            chosen = rule(s.logits, jax.random.fold_in(s.rng, s.step))
+            allowed = s.logits if stop is None else stop.constrain(s.stop_state, s.logits)
+            chosen = rule(allowed, jax.random.fold_in(s.rng, s.step))
+            best = jnp.argmax(s.logits, axis=-1)
+            overruled = ~s.done & ~jnp.isfinite(jnp.take_along_axis(allowed, best[:, None], axis=-1)[:, 0])
             token = jnp.where(s.done, model.pad_id, chosen)
             logprob = jnp.take_along_axis(jax.nn.log_softmax(s.logits, axis=-1), token[:, None], axis=-1)[:, 0]
             logprob = jnp.where(s.done, 0.0, logprob)
@@ -65,6 +71,7 @@ class OneToken(DecodeStrategy):
                 lengths=s.lengths + (~s.done).astype(jnp.int32),
                 done=done,
                 stop_state=stop_state,
+                overruled=s.overruled + overruled.astype(jnp.int32),
                 logits=new_logits.astype(jnp.float32),
                 cache=cache,
             )
@@ -80,4 +87,7 @@ class OneToken(DecodeStrategy):
             fits = (lambda s: cond(s) & (s.cache.index < window)) if window < windows[-1] else cond
             state = state.replace(cache=state.cache.resized(window))
             state = jax.lax.while_loop(fits, lambda s, window=window: body(s, window), state)
-        return state.tokens, state.logprobs, state.lengths, state.done, {}
+        return state.tokens, state.logprobs, state.lengths, state.done, {"overruled": state.overruled}
+
+    def output_fields(self, stats: dict) -> dict:
+        return {"overruled": np.asarray(stats["overruled"])}

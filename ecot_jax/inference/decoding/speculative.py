@@ -108,8 +108,9 @@ class DraftVerifier:
         batch = logits.shape[0]
         budget = max_new_tokens
         logits = logits.astype(jnp.float32)
-        first = self._choose(rule, logits, jax.random.fold_in(rng, 0))
         stop_states = jnp.zeros((batch,), jnp.int32) if stop_states is None else stop_states
+        first = self._choose(rule, logits if stop is None else stop.constrain(stop_states, logits),
+                             jax.random.fold_in(rng, 0))
         ended = jnp.zeros((batch,), bool) if stop is None else stop.done(stop_states)  # by the forced prefix
         if stop is not None:
             stop_states = jnp.where(ended, stop_states, stop.advance(stop_states, first))
@@ -179,6 +180,14 @@ class DraftVerifier:
         chunk = jnp.concatenate([s.last[:, None], proposals], axis=1)  # [B, W]
         logits, cache = self.decode_chunk(chunk, s.cache, window)
         logits = logits.astype(jnp.float32)  # [B, W, V]: logits[:, i] predict the token after chunk[:, i]
+        # The tokens are chosen from the logits a constrained `ActionStop` leaves at each position
+        # (its state after the chunk's tokens up to there), as the one-token loop chooses them.
+        raw_logits = logits
+        if stop is not None and stop.constrained:
+            states = [s.stop_state]
+            for w in range(width - 1):
+                states.append(stop.advance(states[-1], proposals[:, w]))
+            logits = jnp.stack([stop.constrain(state, logits[:, w]) for w, state in enumerate(states)], axis=1)
 
         rng_accept, rng_token = jax.random.split(jax.random.fold_in(s.rng, s.passes + 1))
         if isinstance(rule, Greedy):
@@ -220,7 +229,7 @@ class DraftVerifier:
         columns = jnp.where(write, s.lengths[:, None] + jnp.arange(width)[None, :], budget)  # budget: dropped
         rows = jnp.broadcast_to(jnp.arange(batch)[:, None], columns.shape)
         tokens = s.tokens.at[rows, columns].set(emitted, mode="drop")
-        logprobs = s.logprobs.at[rows, columns].set(_logprob(logits, emitted), mode="drop")
+        logprobs = s.logprobs.at[rows, columns].set(_logprob(raw_logits, emitted), mode="drop")
         done = s.done | jnp.any(write & (emitted == self.eos_id), axis=1)
         if stop is not None:
             done = done | stop.done(stop_state)
