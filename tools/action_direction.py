@@ -46,27 +46,17 @@ class RecordedFrame:
 
 def recorded_frames(specs: list, *, chain_layout: str = "none") -> list[RecordedFrame]:
     """The frames training reads of each recorded episode of `specs` (`replay_check.
-    training_episode_specs`): the expert drives each env from its recorded start; the first
-    ("wait") and the "done" frames are left out, as the Bridge transform leaves them out."""
-    from replay_check import recorded_envs
+    training_episode_specs`, driven by `replay_check.expert_driven`), with the true chain for
+    `chain_layout`."""
+    from replay_check import expert_driven
 
-    from ecot_jax.sim.expert import expert_for
     from ecot_jax.synthetic.oracle_reasoning import true_chain
 
     frames = []
-    for env in recorded_envs(specs):
-        observation, expert = env.observation(), expert_for(env)
-        while True:
-            label, phase = expert.act(env.state)
-            if phase == "done":
-                break
-            if env.state.steps > 0:
-                chain = "" if chain_layout == "none" else true_chain(env, expert, layout=chain_layout)
-                frames.append(RecordedFrame(observation.image_0, observation.instruction, chain,
-                                            np.asarray(label, np.float64), phase))
-            observation, _, done, _ = env.step(label)
-            if done:
-                break
+    for _, env, expert, observation, label, phase in expert_driven(specs):
+        chain = "" if chain_layout == "none" else true_chain(env, expert, layout=chain_layout)
+        frames.append(RecordedFrame(observation.image_0, observation.instruction, chain,
+                                    np.asarray(label, np.float64), phase))
     return frames
 
 
@@ -173,14 +163,19 @@ def print_summary(summary: dict) -> None:
                   f"{'':<18} {c['away']:.3f} / {c['away_other_image']:.3f}")
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def recorded_frames_parser(doc: str, episodes: int) -> argparse.ArgumentParser:
+    """The command line of a tool that reads a checkpoint on its world's recorded training frames."""
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True, help="a training run's --workdir or an imported checkpoint")
     parser.add_argument("--data_root", required=True, help="the synthetic world it trained on")
-    parser.add_argument("--episodes", type=int, default=8, help="the first N training episodes")
+    parser.add_argument("--episodes", type=int, default=episodes, help="the first N training episodes")
     parser.add_argument("--step", type=int, default=None)
-    parser.add_argument("--json", action="store_true")
-    args = parser.parse_args(argv)
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON line")
+    return parser
+
+
+def main(argv=None) -> int:
+    args = recorded_frames_parser(__doc__, episodes=8).parse_args(argv)
     summary = measure(args.checkpoint, args.data_root, episodes=args.episodes, step=args.step)
     if args.json:
         print(json.dumps(summary))

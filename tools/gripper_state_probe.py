@@ -49,29 +49,19 @@ def recorded_states(data_root: str, episodes: int, image_size: int):
     opening f64[N], holding f64[N] (1 when it holds an object), episode index int[N]) of every
     frame the world's first `episodes` recorded training episodes show the expert's policy (the
     first and "done" frames left out, as training leaves them out)."""
-    from replay_check import recorded_envs, training_episode_specs
+    from replay_check import expert_driven, training_episode_specs
 
     from ecot_jax.image_resize import resize_frames
-    from ecot_jax.sim.expert import expert_for
 
     images, points, opening, holding, episode = [], [], [], [], []
-    for e, env in enumerate(recorded_envs(training_episode_specs(data_root, episodes))):
-        observation, expert = env.observation(), expert_for(env)
-        while True:
-            label, phase = expert.act(env.state)
-            if phase == "done":
-                break
-            if env.state.steps > 0:
-                frame = observation.image_0
-                scale = np.array([image_size / frame.shape[1], image_size / frame.shape[0]])
-                images.append(resize_frames(frame, image_size))
-                points.append(env.cameras[0].project(env.state.pose[:3])[0] * scale)
-                opening.append(float(env.state.opening))
-                holding.append(float(env.state.held is not None))
-                episode.append(e)
-            observation, _, done, _ = env.step(label)
-            if done:
-                break
+    for e, env, _, observation, _, _ in expert_driven(training_episode_specs(data_root, episodes)):
+        frame = observation.image_0
+        scale = np.array([image_size / frame.shape[1], image_size / frame.shape[0]])
+        images.append(resize_frames(frame, image_size))
+        points.append(env.cameras[0].project(env.state.pose[:3])[0] * scale)
+        opening.append(float(env.state.opening))
+        holding.append(float(env.state.held is not None))
+        episode.append(e)
     return (np.stack(images), np.stack(points), np.array(opening), np.array(holding), np.array(episode))
 
 
@@ -115,13 +105,9 @@ def measure(checkpoint: str, data_root: str, *, episodes: int = 24, step: int | 
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", required=True, help="a training run's --workdir or an imported checkpoint")
-    parser.add_argument("--data_root", required=True, help="the synthetic world it trained on")
-    parser.add_argument("--episodes", type=int, default=24, help="the first N training episodes (at least 6)")
-    parser.add_argument("--step", type=int, default=None)
-    parser.add_argument("--json", action="store_true")
-    args = parser.parse_args(argv)
+    from action_direction import recorded_frames_parser
+
+    args = recorded_frames_parser(__doc__, episodes=24).parse_args(argv)
     result = measure(args.checkpoint, args.data_root, episodes=args.episodes, step=args.step)
     if args.json:
         print(json.dumps(result))

@@ -129,6 +129,26 @@ def recorded_envs(specs: list) -> list:
     return envs
 
 
+def expert_driven(specs: list):
+    """Yields `(episode index, env, expert, observation, label, phase)` for each frame training reads of
+    each recorded episode of `specs`: the expert drives each env from its recorded start; the
+    first ("wait") and the "done" frames are left out, as the Bridge transform leaves them out.
+    `env.state` is the frame's state; the env steps on after each yield."""
+    from ecot_jax.sim.expert import expert_for
+
+    for index, env in enumerate(recorded_envs(specs)):
+        observation, expert = env.observation(), expert_for(env)
+        while True:
+            label, phase = expert.act(env.state)
+            if phase == "done":
+                break
+            if env.state.steps > 0:
+                yield index, env, expert, observation, label, phase
+            observation, _, done, _ = env.step(label)
+            if done:
+                break
+
+
 def on_path_agreement(policy, envs: list, stats: dict, normalization: str) -> dict:
     """How often the policy's action is the label's, bin for bin, on the recorded training states.
 
