@@ -64,8 +64,9 @@ flags.DEFINE_enum("view", "train", ["train", "ood", "both"], "Closed loop: camer
 flags.DEFINE_enum("reuse", "every_step", reuse_mode_names(),
                   "Closed loop: reasoning reuse mode (speculative: lossless draft verification of the previous chain).")
 flags.DEFINE_integer("freeze_every", 5, "Closed loop, --reuse=freeze: steps between full chains.")
-flags.DEFINE_boolean("constrain_actions", True, "Closed loop: once a chain's ACTION: is out, decode only action tokens "
-                     "until all seven are (--noconstrain_actions: the model's answer as it is, as the reference reads it).")
+flags.DEFINE_boolean("constrain_actions", True, "Once an answer's ACTION: is out, decode only action tokens until all "
+                     "seven are, as the closed loop and the server act (--noconstrain_actions: the model's answers as "
+                     "they are, as the reference reads them).")
 flags.DEFINE_enum("oracle_reasoning", None, ["chain", "high_level"],
                   "Closed loop, tabletop only: force the true chain of each state (the synthetic data's) into the "
                   "policy every step (--compare's checkpoint too). chain: it writes only the action; high_level: it "
@@ -88,6 +89,7 @@ def _offline() -> int:
                             dataset=FLAGS.dataset, unnorm_key=FLAGS.unnorm_key,
                             episodes=4 if FLAGS.episodes is None else (FLAGS.episodes or None),
                             batch_size=FLAGS.batch_size, max_new_tokens=FLAGS.max_new_tokens, dtype=FLAGS.dtype,
+                            constrain_actions=FLAGS.constrain_actions,
                             step=FLAGS.step, gif_episodes=4 if FLAGS.gif_episodes is None else FLAGS.gif_episodes,
                             vlm_json=FLAGS.vlm_json, vlm_rows=FLAGS.vlm_rows)
     report = evaluate(settings)

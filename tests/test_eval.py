@@ -138,7 +138,7 @@ def test_eval_cli_end_to_end_on_a_random_checkpoint(world_and_checkpoint):
     for key in ("action_token_accuracy", "action_l1_normalized_per_dim", "action_mse_real_per_dim",
                 "tag_exact_match", "tag_token_accuracy", "box_mean_iou", "box_recall@0.5",
                 "gripper_px_error_current", "chain_parse_failure_rate", "tokens_per_step", "steps_per_s",
-                "image_reliance"):
+                "image_reliance", "action_constrained_rate"):
         assert key in metrics, key
     assert metrics["image_reliance"]["frames"] == metrics["frames"] and "ACTION" in metrics["image_reliance"]["accuracy"]
     # the synthetic world's own vision-language rows are scored too ("auto"), and the table says so

@@ -96,6 +96,7 @@ class EvalAccumulator:
         self.failures: list[bool] = []
         self.first_problems: collections.Counter = collections.Counter()
         self.invalid_actions: list[bool] = []
+        self.constrained: list[bool] = []  # frames whose action constrained decoding finished
         self.tokens: list[int] = []
         self.generation_s = 0.0
 
@@ -106,6 +107,7 @@ class EvalAccumulator:
         self.pred_norm.append(generation.normalized_action)
         self.true_norm.append(frame.normalized_action)
         self.invalid_actions.append(not generation.action_valid)
+        self.constrained.append(generation.overruled > 0)
         self.tokens.append(generation.num_tokens)
         frame_metrics = {"action_token_accuracy": float(np.mean(generation.action_ids == true_ids))}
         if self.layout == "none" or not frame.chain:
@@ -153,6 +155,7 @@ class EvalAccumulator:
             "action_l1_real": float(np.mean(real["l1"])), "action_l1_real_per_dim": real["l1"],
             "action_mse_real": float(np.mean(real["mse"])), "action_mse_real_per_dim": real["mse"],
             "action_invalid_rate": mean(self.invalid_actions),
+            "action_constrained_rate": mean(self.constrained),
             "tokens_per_step": mean(self.tokens),
             "steps_per_s": len(self.pred_ids) / self.generation_s if self.generation_s > 0 else None,
         }

@@ -34,6 +34,9 @@ class EvalSettings:
     episodes: int | None = 4
     batch_size: int = 8
     max_new_tokens: int | None = None
+    # The policy as the closed loop and the server run it: once ` ACTION:` is out, only action
+    # tokens (ActionStop.constrain); `action_constrained_rate` counts the frames it changed.
+    constrain_actions: bool = True
     dtype: str | None = "auto"  # float32 on CPU (inference.policy.resolve_compute_dtype)
     step: int | None = None
     gif_episodes: int = 4  # GIFs (and frame PNGs) for the first episodes only
@@ -79,7 +82,8 @@ def evaluate(settings: EvalSettings) -> dict:
 
     check_output_dir(settings.out, "--out")  # a file or read-only --out fails now, not after the episodes
     policy = load_policy(settings.checkpoint, unnorm_key=settings.unnorm_key, dataset=settings.dataset,
-                         step=settings.step, max_new_tokens=settings.max_new_tokens, dtype=settings.dtype)
+                         step=settings.step, max_new_tokens=settings.max_new_tokens, dtype=settings.dtype,
+                         constrain_actions=settings.constrain_actions)
     generator, meta, unnorm_key, stats = policy.generator, policy.meta, policy.unnorm_key, policy.action_stats
     data_root = _resolve_data_root(settings.data_root, settings.progress)
     out_dir = Path(settings.out)

@@ -5,6 +5,7 @@ action accuracy, the grounded tags, whether the policy reads its image, and the 
 >>> print(summary_lines({"checkpoint": "runs/x", "step": 600, "dataset": "bridge_orig",
 ...     "per_episode": [{}, {}], "images": ["a.gif"], "metrics": {"frames": 70,
 ...     "chain_parse_failure_rate": 0.0, "chain_first_problems": {}, "action_invalid_rate": 0.0,
+...     "action_constrained_rate": 0.05,
 ...     "action_token_accuracy": 0.61, "action_l1_normalized": 0.12, "action_l1_real": 0.012,
 ...     "tag_exact_match": {"TASK": 0.8, "PLAN": 0.3}, "box_mean_iou": 0.02, "box_recall@0.5": 0.0,
 ...     "gripper_px_error_current": 41.5, "tokens_per_step": 184.8, "steps_per_s": 3.2,
@@ -12,7 +13,7 @@ action accuracy, the grounded tags, whether the policy reads its image, and the 
 ...     "vlm_image_reliance": {"rows": 64, "image_reliance": 0.002, "loss_increase": 0.011}}}, "OUT"))
 offline eval of runs/x (step 600): 70 held-out frames of 2 bridge_orig episodes
   chain parse failures   0.000  (the main job's bound: < 0.1)
-  invalid actions        0.000  (the main job's bound: < 0.05)
+  invalid actions        0.000  (the main job's bound: < 0.05); constrained decoding finished the model's action in 0.050 of the frames
   action tokens          accuracy 0.610, L1 0.1200 normalised, 0.0120 in robot units
   tags, exact match      TASK 0.80  PLAN 0.30
   boxes, gripper         box mean IoU 0.020, recall@0.5 0.000; gripper point error 41.5 px
@@ -43,8 +44,11 @@ def summary_lines(report: dict, out: str) -> str:
         first = "; first problems: " + ", ".join(f"{k} ({v})" for k, v in list(problems.items())[:3]) if problems else ""
         lines.append(f"  chain parse failures   {_number(m['chain_parse_failure_rate'])}  "
                      f"(the main job's bound: < {PARSE_FAILURE_BOUND}){first}")
+    constrained = m.get("action_constrained_rate")
     lines.append(f"  invalid actions        {_number(m.get('action_invalid_rate'))}  "
-                 f"(the main job's bound: < {INVALID_ACTION_BOUND})")
+                 f"(the main job's bound: < {INVALID_ACTION_BOUND})"
+                 + (f"; constrained decoding finished the model's action in {constrained:.3f} of the frames"
+                    if constrained else ""))
     lines.append(f"  action tokens          accuracy {_number(m['action_token_accuracy'])}, "
                  f"L1 {_number(m['action_l1_normalized'], 4)} normalised, {_number(m['action_l1_real'], 4)} in robot units")
     if m.get("tag_exact_match"):
