@@ -13,8 +13,8 @@ scene written as text, the question's `ball` meets an image token it already kno
 `where_weight > 0` a linear head must also read off each projected token where its patch is and
 where the gripper is from it (the vision stage's "where" targets), so the tokens keep what a policy
 needs to move the gripper. With `gripper_state` the gripper's cells are half `gripper`, half
-`open` or `close`, and the head also reads off every token whether the gripper holds an object and
-how open it is: a one-frame policy tells descending to an object from lifting it only by that. A
+`open` or `close`, and the head also reads off the gripper's own tokens whether it holds an object and
+how open it is (off the gripper's own patches): a one-frame policy tells descending to an object from lifting it only by that. A
 config with `config.word_align.steps > 0` runs it at start
 (`ensure_word_align`), cached under `DATA_ROOT/checkpoints/`.
 
@@ -32,7 +32,7 @@ import numpy as np
 
 from ecot_jax.training.stage_cache import StageStopped, cached_stage, config_tokenizer
 
-VERSION = 1                     # bump when the renders, targets or the objective change (new cache keys)
+VERSION = 2                     # bump when the renders, targets or the objective change (new cache keys)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,8 +47,8 @@ class AlignSettings:
     where_weight: float = 1.0   # 0: words only
     fresh_projector: bool = True
     # The gripper's state in the tokens: its cells' words become half "gripper", half "open" (open
-    # and empty) or "close", and the `where` head also reads off every token whether the gripper
-    # holds an object and its opening (in quarters), as it reads where the gripper is.
+    # and empty) or "close", and the `where` head also reads off the gripper's own tokens whether
+    # it holds an object and its opening (in quarters).
     gripper_state: bool = False
 
 
@@ -191,8 +191,12 @@ def align_projector(params: dict, meta, tokenizer, settings: AlignSettings, log=
              gripper_offsets(tool_points, tower.patch_size, per_side)]
     where_classes = (per_side, per_side, 2 * per_side - 1, 2 * per_side - 1)    # row, column, offset u, offset v
     if settings.gripper_state:
-        where.append(np.broadcast_to(gripper_state_targets(renders.openings, renders.holding)[:, None],
-                                     (len(images), per_side ** 2, 2)))
+        # Read off the gripper's own patches only (-1 elsewhere: no loss): the projector maps each
+        # patch on its own, so a patch away from the gripper cannot know what it holds.
+        on_gripper = (kinds == KIND_CLASSES.index("gripper")).any(-1)[..., None]   # [N, P, 1]
+        state = np.broadcast_to(gripper_state_targets(renders.openings, renders.holding)[:, None],
+                                (len(images), per_side ** 2, 2))
+        where.append(np.where(on_gripper, state, -1))
         where_classes += (2, OPENING_BINS)                                       # holding, opening quarter
     where = np.concatenate(where, -1).astype(np.int32)                           # [N, P, len(where_classes)]
     model = VLA(cfg)
@@ -220,7 +224,12 @@ def align_projector(params: dict, meta, tokenizer, settings: AlignSettings, log=
         tokens = project(train["projector"], x)
         word = jnp.mean(jnp.sum((tokens - target) ** 2, -1)) / scale
         ce = optax.softmax_cross_entropy_with_integer_labels
-        place = sum(ce(logits, where_target[..., i]).mean() for i, logits in enumerate(where_logits(train, tokens)))
+
+        def mean_ce(logits, labels):          # over the patches with a label (>= 0)
+            known = labels >= 0
+            return jnp.sum(ce(logits, jnp.maximum(labels, 0)) * known) / jnp.maximum(jnp.sum(known), 1)
+
+        place = sum(mean_ce(logits, where_target[..., i]) for i, logits in enumerate(where_logits(train, tokens)))
         return word, place / len(where_classes)
 
     def loss_fn(train, x, target, where_target):
@@ -262,7 +271,9 @@ def align_projector(params: dict, meta, tokenizer, settings: AlignSettings, log=
                 "kind_word_accuracy": float((kind_scores.argmax(-1) + 2 == kind_major)[has_object].mean()),
                 "row": float(right[..., 0].mean()), "column": float(right[..., 1].mean()),
                 "gripper_offset": float((right[..., 2] & right[..., 3]).mean()),
-                **({"holding": float(right[..., 4].mean()), "opening_quarter": float(right[..., 5].mean())}
+                **({"holding": float(right[..., 4][where[held][..., 4] >= 0].mean()),
+                    "opening_quarter": float(right[..., 5][where[held][..., 5] >= 0].mean()),
+                    "holding_share": float(where[held][..., 4][where[held][..., 4] >= 0].mean())}
                    if settings.gripper_state else {})}
 
     before = held_out_report(train)
