@@ -13,10 +13,10 @@ scene written as text, the question's `ball` meets an image token it already kno
 `where_weight > 0` a linear head must also read off each projected token where its patch is and
 where the gripper is from it (the vision stage's "where" targets), so the tokens keep what a policy
 needs to move the gripper. With `gripper_state` the gripper's cells are half `gripper`, half
-`open` or `close`, and the head also reads off the gripper's own tokens whether it holds an object and
-how open it is (off the gripper's own patches): a one-frame policy tells descending to an object from lifting it only by that. A
-config with `config.word_align.steps > 0` runs it at start
-(`ensure_word_align`), cached under `DATA_ROOT/checkpoints/`.
+`open` or `close`, and the head also reads off the gripper's own tokens whether it holds an object
+and how open it is: a one-frame policy tells descending to an object from lifting it only by that.
+A config with `config.word_align.steps > 0` runs it at start (`ensure_word_align`), cached under
+`DATA_ROOT/checkpoints/`.
 
 Measured on the probe world (docs/results.md, "The mini-OpenVLA base"): after both stages and 500
 steps on image rows the model reads the plate's colour off its image (+0.37 nats per answer token
