@@ -36,12 +36,12 @@ def test_the_features_are_the_gripper_patch_of_each_layer(load_tool, random_chec
     tool, perception = load_tool("gripper_state_probe"), load_tool("perception_probe")
     from ecot_jax.checkpoints import load_checkpoint
 
-    _, meta = load_checkpoint(str(random_checkpoint_dir))
+    params, meta = load_checkpoint(str(random_checkpoint_dir))
     tower = meta.model.dino or meta.model.siglip
     size, patch = tower.image_size, tower.patch_size
     images = np.random.default_rng(0).integers(0, 256, (3, size, size, 3), dtype=np.uint8)
     patches = np.array([0, 1, (size // patch) ** 2 - 1])
-    features = tool.gripper_patch_features(str(random_checkpoint_dir), images, patches, patch)
+    features = tool.gripper_patch_features(params, meta, images, patches, patch)
     assert np.allclose(features["pixels"][1] * 255, images[1, :patch, patch:2 * patch].ravel())
     for layer in ("projector", "towers"):
         tokens = perception.image_tokens(str(random_checkpoint_dir), images, layer=layer).reshape(3, (size // patch) ** 2, -1)

@@ -28,7 +28,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-LAYERS = ("pixels", "towers", "projector")
 STATES = ("opening", "holding")
 
 
@@ -65,11 +64,11 @@ def recorded_states(data_root: str, episodes: int, image_size: int):
     return (np.stack(images), np.stack(points), np.array(opening), np.array(holding), np.array(episode))
 
 
-def gripper_patch_features(checkpoint: str, images: np.ndarray, patches: np.ndarray, patch: int,
-                           step: int | None = None) -> dict[str, np.ndarray]:
+def gripper_patch_features(params: dict, meta, images: np.ndarray, patches: np.ndarray,
+                           patch: int) -> dict[str, np.ndarray]:
     """{layer: f32[N, D]}: each frame's gripper patch as raw pixels, as the towers' token and as the
-    projector's."""
-    from perception_probe import image_tokens
+    projector's (of the checkpoint `load_checkpoint` gave as `params`, `meta`)."""
+    from perception_probe import loaded_image_tokens
 
     per_side = images.shape[1] // patch
     rows, columns = patches // per_side, patches % per_side
@@ -77,7 +76,7 @@ def gripper_patch_features(checkpoint: str, images: np.ndarray, patches: np.ndar
                        for image, r, c in zip(images, rows, columns)]).astype(np.float32) / 255
     features = {"pixels": pixels}
     for layer in ("towers", "projector"):
-        tokens = image_tokens(checkpoint, images, step=step, layer=layer)
+        tokens = loaded_image_tokens(params, meta, images, layer=layer)
         tokens = tokens.reshape(len(images), per_side * per_side, -1)
         features[layer] = tokens[np.arange(len(images)), patches]
     return features
@@ -89,14 +88,14 @@ def measure(checkpoint: str, data_root: str, *, episodes: int = 24, step: int | 
 
     from ecot_jax.checkpoints import load_checkpoint
 
-    _, meta = load_checkpoint(checkpoint, step)
+    params, meta = load_checkpoint(checkpoint, step)
     tower = meta.model.dino or meta.model.siglip
     images, points, opening, holding, episode = recorded_states(data_root, episodes, tower.image_size)
     if len(np.unique(episode)) < 6:
         raise ValueError(f"--episodes={episodes}: the probe fits on two thirds of the episodes and scores on "
                          "the rest; it needs at least 6")
-    features = gripper_patch_features(checkpoint, images, patch_index(points, tower.image_size, tower.patch_size),
-                                      tower.patch_size, step=step)
+    features = gripper_patch_features(params, meta, images, patch_index(points, tower.image_size, tower.patch_size),
+                                      tower.patch_size)
     targets = {"opening": opening[:, None], "holding": holding[:, None]}
     r2 = {layer: {state: round(probe(x, targets[state], episode)["r2"], 4) for state in STATES}
           for layer, x in features.items()}

@@ -70,13 +70,19 @@ def image_tokens(checkpoint: str, images: np.ndarray, batch: int = 32, step: int
                  layer: str = "projector") -> np.ndarray:
     """f32[N, P * D]: each image's tokens, flattened: the projector's output (what the LLM sees) or
     the towers' (`layer="towers"`, before the projector)."""
+    from ecot_jax.checkpoints import load_checkpoint
+
+    params, meta = load_checkpoint(checkpoint, step)
+    return loaded_image_tokens(params, meta, images, batch=batch, layer=layer)
+
+
+def loaded_image_tokens(params: dict, meta, images: np.ndarray, batch: int = 32, layer: str = "projector") -> np.ndarray:
+    """`image_tokens` of an already loaded checkpoint (`load_checkpoint`'s params and meta)."""
     import jax
 
-    from ecot_jax.checkpoints import load_checkpoint
     from ecot_jax.models.vla import VLA
     from ecot_jax.training.tower_pretrain import tower_tokens
 
-    params, meta = load_checkpoint(checkpoint, step)
     model = VLA(meta.model.replace(dtype="float32"))
     method = VLA.patch_embeddings if layer == "projector" else tower_tokens
     embed = jax.jit(lambda p, x: model.apply({"params": p}, x, method=method))
