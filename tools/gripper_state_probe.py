@@ -18,7 +18,6 @@ the towers hold. Writes nothing; `--json` prints the results as one JSON line.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
