@@ -50,10 +50,14 @@ class OneToken(DecodeStrategy):
         )
 
         def body(s: SamplingState, window: int) -> SamplingState:
-            allowed = s.logits if stop is None else stop.constrain(s.stop_state, s.logits)
+            constrained = stop is not None and stop.constrained
+            allowed = stop.constrain(s.stop_state, s.logits) if constrained else s.logits
             chosen = rule(allowed, jax.random.fold_in(s.rng, s.step))
-            best = jnp.argmax(s.logits, axis=-1)
-            overruled = ~s.done & ~jnp.isfinite(jnp.take_along_axis(allowed, best[:, None], axis=-1)[:, 0])
+            if constrained:  # the model's own most likely token excluded (no work in the loop otherwise)
+                best = jnp.argmax(s.logits, axis=-1)
+                overruled = ~s.done & ~jnp.isfinite(jnp.take_along_axis(allowed, best[:, None], axis=-1)[:, 0])
+            else:
+                overruled = jnp.zeros_like(s.done)
             token = jnp.where(s.done, model.pad_id, chosen)
             logprob = jnp.take_along_axis(jax.nn.log_softmax(s.logits, axis=-1), token[:, None], axis=-1)[:, 0]
             logprob = jnp.where(s.done, 0.0, logprob)
