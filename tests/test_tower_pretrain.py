@@ -168,6 +168,26 @@ def test_with_scene_summary_every_token_learns_the_scene_map(random_checkpoint_d
         tower_pretrain.pretrained_dir(random_checkpoint_dir, SETTINGS, "root")
 
 
+def test_with_gripper_state_every_token_learns_what_the_gripper_holds(random_checkpoint_dir):
+    """Held-out holding and opening-quarter accuracy over every token, beside the majority share a
+    token that always answers "not holding" gets; it trains, and it keys its own cached init."""
+    import dataclasses
+
+    params, meta = load_checkpoint(random_checkpoint_dir)
+    settings = dataclasses.replace(SETTINGS, gripper_state=True)
+    _, metrics = tower_pretrain.pretrain_towers(params, meta.model, settings, progress=False, log=lambda _: None)
+    accuracy = metrics["held_out_cell_accuracy"]
+    assert {"holding", "opening_quarter", "holding_share"} <= set(accuracy)
+    assert all(0.0 <= v <= 1.0 for v in accuracy.values())
+    assert 0.0 < accuracy["holding_share"] < 1.0     # the held-out renders hold an object in some frames only
+    assert metrics["final_loss"] < metrics["first_loss"]
+    config = _config(random_checkpoint_dir, "root", steps=SETTINGS.steps)
+    config.tower_pretrain.gripper_state = True
+    assert tower_pretrain.settings_from_config(config.tower_pretrain) == settings
+    assert tower_pretrain.pretrained_dir(random_checkpoint_dir, settings, "root") != \
+        tower_pretrain.pretrained_dir(random_checkpoint_dir, SETTINGS, "root")
+
+
 def test_a_stop_request_ends_the_stage_within_a_step_and_caches_nothing(random_checkpoint_dir, tmp_path):
     asked = []
 

@@ -32,8 +32,8 @@ import numpy as np
 
 from ecot_jax.training import stage_cache
 from ecot_jax.training.stage_cache import StageStopped, cached_stage, stage_dir, write_checkpoint  # noqa: F401 (re-exported)
-from ecot_jax.training.tower_targets import (CELL_PIXELS, COLOUR_CLASSES, KIND_CLASSES, gripper_offsets,
-                                             patch_cells, render_frames, scene_map)
+from ecot_jax.training.tower_targets import (CELL_PIXELS, COLOUR_CLASSES, KIND_CLASSES, OPENING_BINS, gripper_offsets,
+                                             gripper_state_targets, patch_cells, render_frames, scene_map)
 
 # Cells with something in them weigh this much more in the loss: most of a frame is table.
 OBJECT_WEIGHT = 4.0
@@ -54,6 +54,12 @@ class StageSettings:
     # patches each colour and kind covers, and the gripper's cell), so the LLM can read where the
     # named object is from any token instead of first learning to find its patch.
     scene_summary: bool = False
+    # True: every patch token also answers whether the gripper holds an object and which quarter of
+    # its range it is open. One frame tells descending from lifting, and lowering into a container
+    # from retreating, only by that state; without this target the trained towers keep it at a
+    # linear R^2 of 0.31-0.35 (tools/gripper_state_probe.py). Every token answers, not only the
+    # gripper's: the towers attend across patches, and the LLM need not first find the gripper.
+    gripper_state: bool = False
 
 
 # --------------------------------------------------------------------------------- training
@@ -90,8 +96,9 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     per_side, cells = size // patch, (patch // CELL_PIXELS) ** 2
     held_out = max(min(256, settings.frames), settings.frames // 10)
     with tqdm(total=settings.frames + held_out, desc="render", unit="frame", disable=not progress) as bar:
-        images, colours, kinds, tool_points, _, _ = render_frames(settings.frames + held_out, settings.seed, size,
-                                                                  size // CELL_PIXELS, progress=lambda: bar.update(1))
+        images, colours, kinds, tool_points, openings, holding = render_frames(
+            settings.frames + held_out, settings.seed, size, size // CELL_PIXELS, progress=lambda: bar.update(1))
+    state = gripper_state_targets(openings, holding)                          # int32[N, 2]: holding, quarter
     grid = size // CELL_PIXELS
     summary = scene_map(colours, kinds, per_side)                             # bool[N, M, P]
     gripper_cell = np.clip(np.floor(tool_points / CELL_PIXELS), 0, grid - 1).astype(np.int32)  # [N, 2] (u, v)
@@ -106,6 +113,8 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     parts = {"cells": cells * classes, "row": per_side, "column": per_side, "offset_u": reach, "offset_v": reach}
     if settings.scene_summary:
         parts.update(summary=summary.shape[1] * summary.shape[2], gripper_u=grid, gripper_v=grid)
+    if settings.gripper_state:
+        parts.update(holding=2, opening=OPENING_BINS)
     bounds = np.cumsum([0] + list(parts.values()))
     key = jax.random.PRNGKey(settings.seed)
     head = {"kernel": jax.random.normal(key, (width, int(bounds[-1])), jnp.float32) * width ** -0.5,
@@ -147,6 +156,10 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
             loss += (bce.sum((-2, -1)) / summary.shape[2]).mean() + (
                 ce(logits["gripper_u"], jnp.broadcast_to(cell[..., 0], shape))
                 + ce(logits["gripper_v"], jnp.broadcast_to(cell[..., 1], shape))).mean()
+        if settings.gripper_state:
+            frame_state = targets["state"][:, None]                                  # [B, 1, 2]
+            loss += (ce(logits["holding"], jnp.broadcast_to(frame_state[..., 0], shape))
+                     + ce(logits["opening"], jnp.broadcast_to(frame_state[..., 1], shape))).mean()
         return loss
 
     schedule = optax.warmup_cosine_decay_schedule(0.0, settings.learning_rate, min(200, settings.steps // 10 + 1),
@@ -171,7 +184,9 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     def accuracy(train) -> dict:
         """Held-out accuracy: colour and kind over cells with something in them; row, column and
         the gripper offset (both axes right) over every patch; with `scene_summary` also the map's
-        recall and precision (over every token's map) and the gripper's cell (both axes right)."""
+        recall and precision (over every token's map) and the gripper's cell (both axes right); with
+        `gripper_state` also holding and the opening's quarter (over every token) and the share of
+        held-out frames that hold an object (what always answering "not holding" gets)."""
         hits = dict.fromkeys(("colour", "kind", "row", "column", "gripper_offset"), 0)
         occupied_cells = patches = 0
         found = marked = present = 0
@@ -195,7 +210,14 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
                 hits.setdefault("gripper_cell", 0)
                 hits["gripper_cell"] += int(((guess["gripper_u"] == gripper_cell[start:stop, None, 0])
                                              & (guess["gripper_v"] == gripper_cell[start:stop, None, 1])).sum())
+            if settings.gripper_state:
+                truth = state[start:stop, None]
+                for name, column in (("holding", 0), ("opening_quarter", 1)):
+                    hits.setdefault(name, 0)
+                    hits[name] += int((guess["holding" if column == 0 else "opening"] == truth[..., column]).sum())
         result = {name: hits[name] / max(occupied_cells if name in ("colour", "kind") else patches, 1) for name in hits}
+        if settings.gripper_state:
+            result["holding_share"] = float(state[settings.frames:, 0].mean())
         if settings.scene_summary:
             result.update(summary_recall=found / max(present, 1), summary_precision=found / max(marked, 1))
         return result
@@ -211,6 +233,8 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
             targets = {"colour": colours[pick], "kind": kinds[pick], "offset": offsets[pick]}
             if settings.scene_summary:
                 targets.update(summary=summary[pick], gripper_cell=gripper_cell[pick])
+            if settings.gripper_state:
+                targets["state"] = state[pick]
             trainable, opt_state, loss = step(trainable, opt_state, images[pick], targets)
             if index % 50 == 0 or index == settings.steps - 1:
                 losses.append(float(loss))
@@ -224,6 +248,8 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
         f"gripper offset {after['gripper_offset']:.3f}"
         + (f"; scene map recall {after['summary_recall']:.3f}, precision {after['summary_precision']:.3f}, "
            f"gripper cell {after['gripper_cell']:.3f}" if settings.scene_summary else "")
+        + (f"; holding {after['holding']:.3f} (always not: {1 - after['holding_share']:.3f}), opening quarter "
+           f"{after['opening_quarter']:.3f}" if settings.gripper_state else "")
         + f"; loss {losses[-1]:.3f}, {metrics['seconds']:.0f} s")
     out = dict(params)
     out.update({name: jax.device_get(trainable.get("towers", tower_params)[name]) for name in towers})

@@ -93,6 +93,9 @@ def cell_classes(labels: np.ndarray, objects, grid: int) -> tuple[np.ndarray, np
     return colour_of[winner], kind_of[winner]
 
 
+OPENING_BINS = 4                # the gripper's opening as a target: which quarter of its range
+
+
 class Renders(NamedTuple):
     """`render_frames`' output: N rendered training scenes at the model's size S."""
 
@@ -162,6 +165,17 @@ def patch_cells(classes: np.ndarray, patches_per_side: int) -> np.ndarray:
     p = patches_per_side
     c = classes.shape[1] // p
     return classes.reshape(n, p, c, p, c).transpose(0, 1, 3, 2, 4).reshape(n, p * p, c * c).astype(np.int32)
+
+
+def gripper_state_targets(openings: np.ndarray, holding: np.ndarray) -> np.ndarray:
+    """int32[N, 2]: (holds an object, its opening's quarter 0..OPENING_BINS - 1) per frame (the
+    gripper-state targets of the vision stage and the word align stage).
+
+    >>> gripper_state_targets(np.array([0.0, 0.3, 1.0]), np.array([False, True, False])).tolist()
+    [[0, 0], [1, 1], [0, 3]]
+    """
+    quarter = np.clip(np.floor(np.asarray(openings) * OPENING_BINS), 0, OPENING_BINS - 1)
+    return np.stack([np.asarray(holding, np.int32), quarter.astype(np.int32)], -1)
 
 
 def gripper_offsets(tool_points: np.ndarray, patch: int, per_side: int) -> np.ndarray:

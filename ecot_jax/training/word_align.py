@@ -55,7 +55,6 @@ class AlignSettings:
 BACKGROUND_WORD = "table"
 GRIPPER_STATE_WORDS = ("open", "close")
 OPEN_AT = 0.9                   # an empty gripper at least this open is "open" (the expert approaches fully open)
-OPENING_BINS = 4
 
 
 def word_ids(tokenizer, words) -> np.ndarray:
@@ -127,16 +126,6 @@ def gripper_state_classes(colours: np.ndarray, openings: np.ndarray, holding: np
     return np.where(colours == colour_class("gripper"), state, colours).astype(np.uint8)
 
 
-def gripper_state_targets(openings: np.ndarray, holding: np.ndarray) -> np.ndarray:
-    """int32[N, 2]: (holds an object, its opening's quarter 0..OPENING_BINS - 1) per frame.
-
-    >>> gripper_state_targets(np.array([0.0, 0.3, 1.0]), np.array([False, True, False])).tolist()
-    [[0, 0], [1, 1], [0, 3]]
-    """
-    quarter = np.clip(np.floor(np.asarray(openings) * OPENING_BINS), 0, OPENING_BINS - 1)
-    return np.stack([np.asarray(holding, np.int32), quarter.astype(np.int32)], -1)
-
-
 def fresh_projector(model_config, features: np.ndarray, seed: int) -> dict:
     """A new projector for `features` f32[B, P, Dv]: Flax's init with its first layer divided by the
     features' rms (the towers' tokens are ~100 in norm) and its last by sqrt(width), so its tokens
@@ -166,8 +155,8 @@ def align_projector(params: dict, meta, tokenizer, settings: AlignSettings, log=
 
     from ecot_jax.models.vla import VLA
     from ecot_jax.training.tower_pretrain import tower_tokens
-    from ecot_jax.training.tower_targets import (CELL_PIXELS, COLOUR_CLASSES, KIND_CLASSES, gripper_offsets,
-                                                 patch_cells, render_frames)
+    from ecot_jax.training.tower_targets import (CELL_PIXELS, COLOUR_CLASSES, KIND_CLASSES, OPENING_BINS,
+                                                 gripper_offsets, gripper_state_targets, patch_cells, render_frames)
 
     cfg = meta.model.replace(dtype="float32")
     tower = cfg.dino or cfg.siglip
