@@ -5,10 +5,11 @@ mini-OpenVLA base"). Is that its perception, or the LLM learning to act? This to
 away and writes the simulator's true state as text where the image tokens go, right after BOS, as
 the language stage writes its scenes (`training.language_stage`):
 
-    <s> Scene: the blue ball at 312 -48 30 yaw 0; the yellow bowl at 254 81 0 yaw 12; gripper at 300 -20 150 yaw 5 open 100 holding nothing. In: What action should the robot take to put the blue ball in the yellow bowl?
+    <s> Scene: the blue ball 312 -48 30; the red block 254 81 0 yaw 12; gripper 300 -20 150 yaw 5 open 100 holding nothing. In: What action should the robot take to put the blue ball in the yellow bowl?
     Out: ▁ <7 action tokens> </s>
 
-(positions in mm in the robot's frame, yaws in degrees, the opening in percent). Everything else
+(positions in mm in the robot's frame; yaws in degrees, of the blocks only, as the round objects'
+do not matter; the opening in percent). Everything else
 is the base's: the world's expert and its recovery data (clean episodes and as many at 0.25 x the
 step of executed noise, labels always clean), OpenVLA's prompt, q01/q99 normalisation and 256
 action bins, the LLM from the language stage's checkpoint, AdamW on the LLM alone. The closed loop
@@ -49,12 +50,13 @@ def state_text(state) -> str:
     >>> from ecot_jax.sim.world import TableObject
     >>> ball = TableObject("ball", "blue", (0.3124, -0.048, 0.03))
     >>> state_text(SimState.initial([ball], [0.3, -0.02, 0.15, 0.0, 0.0, 0.1]))
-    'Scene: the blue ball at 312 -48 30 yaw 0; gripper at 300 -20 150 yaw 6 open 100 holding nothing.'
+    'Scene: the blue ball 312 -48 30; gripper 300 -20 150 yaw 6 open 100 holding nothing.'
     """
-    parts = [f"{obj.phrase} at {_mm(obj.position)} yaw {round(np.degrees(obj.yaw))}" for obj in state.objects]
+    parts = [f"{obj.phrase} {_mm(obj.position)}" + (f" yaw {round(np.degrees(obj.yaw))}" if obj.kind == "block" else "")
+             for obj in state.objects]
     held = "nothing" if state.held is None else state.objects[state.held].phrase
     pose = state.pose
-    parts.append(f"gripper at {_mm(pose[:3])} yaw {round(np.degrees(pose[5]))} open {round(100 * state.opening)} "
+    parts.append(f"gripper {_mm(pose[:3])} yaw {round(np.degrees(pose[5]))} open {round(100 * state.opening)} "
                  f"holding {held}")
     return "Scene: " + "; ".join(parts) + "."
 
@@ -104,6 +106,8 @@ class TextRows:
 
     def build(self, scenes, instructions, action_ids) -> dict[str, np.ndarray]:
         batch = self.batcher.robot(list(instructions), [""] * len(instructions), np.asarray(action_ids))
+        if batch.dropped.any():
+            raise ValueError(f"a prompt does not fit --max_len {self.max_len}: {instructions[int(np.argmax(batch.dropped))]!r}")
         scene_ids = self.tokenizer(list(scenes), add_special_tokens=False)["input_ids"]
         out = {"tokens": np.full((len(scenes), self.max_len), self.tokenizer.pad_token_id, np.int32),
                "token_mask": np.zeros((len(scenes), self.max_len), bool),
@@ -126,7 +130,7 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--learning_rate", type=float, default=2e-3)
-    parser.add_argument("--max_len", type=int, default=192)
+    parser.add_argument("--max_len", type=int, default=224)
     parser.add_argument("--eval_episodes", type=int, default=20)
     parser.add_argument("--eval_every", type=int, default=0, help="also run the closed loop every N steps (0: at the end)")
     parser.add_argument("--out", required=True, help="where the report (and the trained LLM) go")
