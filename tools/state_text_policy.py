@@ -132,6 +132,7 @@ def main(argv=None) -> int:
     parser.add_argument("--learning_rate", type=float, default=2e-3)
     parser.add_argument("--max_len", type=int, default=224)
     parser.add_argument("--eval_episodes", type=int, default=20)
+    parser.add_argument("--eval_max_steps", type=int, default=72, help="steps per closed-loop episode (the closed loop's 72)")
     parser.add_argument("--eval_every", type=int, default=0, help="also run the closed loop every N steps (0: at the end)")
     parser.add_argument("--out", required=True, help="where the report (and the trained LLM) go")
     args = parser.parse_args(argv)
@@ -198,7 +199,7 @@ def main(argv=None) -> int:
     def closed_loop(llm, episodes: int) -> dict:
         """Greedy 7-token answers from the env's state text, `episodes` of in_distribution/train in lockstep."""
         suite = make_suite("in_distribution", "train", episodes)
-        envs = [TabletopEnv(render=False) for _ in suite]
+        envs = [TabletopEnv(render=False, max_steps=args.eval_max_steps) for _ in suite]
         for env, (seed, task) in zip(envs, suite):
             env.reset(seed, task)
         dummy = np.zeros((1, 7), np.int32) + first

@@ -1,0 +1,59 @@
+"""tools/state_text_policy.py: the perfect-perception upper bound. Its rows must be the expert's
+clean labels on the states it visited, its text the simulator's state, its loss only on the action
+tokens and EOS, and the whole tool must train and run its closed loop."""
+
+import doctest
+import json
+
+import numpy as np
+import pytest
+
+from ecot_jax.sim.env import TabletopEnv
+from ecot_jax.sim.expert import record_episode
+from ecot_jax.sim.tasks import sample_task
+
+
+def test_doctests(load_tool):
+    assert doctest.testmod(load_tool("state_text_policy")).failed == 0
+
+
+def test_clean_rows_are_the_experts_recorded_episode(load_tool):
+    tool = load_tool("state_text_policy")
+    rows = tool.record([4], 0.0)
+    task = sample_task(np.random.default_rng([4, 31]), "training")
+    episode = record_episode(TabletopEnv(render=False), 4, task)
+    assert [instruction for _, instruction, _ in rows] == [task.instruction] * len(rows)
+    # every recorded step but the final "done" one, with the same clean actions
+    assert len(rows) == episode.num_steps - 1
+    np.testing.assert_allclose(np.stack([a for _, _, a in rows]), episode.actions[:-1], atol=1e-6)
+    carrying = [text for (text, _, _), phase in zip(rows, episode.phases) if phase == "carry"]
+    assert carrying and all(f"holding {task.target.phrase}" in text for text in carrying)
+    assert "holding nothing" in rows[0][0]
+    # under noise the executed path leaves the clean one, the labels stay the expert's
+    noisy = tool.record([4], 0.25)
+    assert [t for t, _, _ in noisy][:3] != [t for t, _, _ in rows][:3]
+
+
+def test_rows_put_the_scene_after_bos_and_train_only_the_actions(load_tool, tiny_tokenizer):
+    tool = load_tool("state_text_policy")
+    rows = tool.TextRows(tiny_tokenizer, max_len=160)
+    ids = rows.actions.encode(np.linspace(-1, 1, 7)[None])
+    built = rows.build(["Scene: the red ball 1 2 3."], ["pick up the ball"], ids)
+    scene = tiny_tokenizer("Scene: the red ball 1 2 3.", add_special_tokens=False)["input_ids"]
+    tokens, targets = built["tokens"][0], built["loss_mask"][0]
+    assert tokens[0] == tiny_tokenizer.bos_token_id and tokens[1:1 + len(scene)].tolist() == scene
+    assert tokens[targets].tolist() == ids[0].tolist() + [tiny_tokenizer.eos_token_id]
+    with pytest.raises(ValueError, match="max_len"):
+        tool.TextRows(tiny_tokenizer, max_len=20).build(["Scene: " + "the red ball 1 2 3; " * 10], ["go"], ids)
+
+
+def test_it_trains_and_runs_its_closed_loop(load_tool, random_checkpoint_dir, tiny_tokenizer_dir, tmp_path):
+    tool = load_tool("state_text_policy")
+    assert tool.main(["--init", str(random_checkpoint_dir), "--tokenizer", str(tiny_tokenizer_dir), "--episodes", "1",
+                      "--steps", "2", "--batch", "4", "--max_len", "320", "--eval_episodes", "2",
+                      "--eval_max_steps", "2", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    (last,) = report["log"]
+    assert last["step"] == 2 and np.isfinite(last["loss"]) and 0 <= last["action_accuracy"] <= 1
+    loop = last["closed_loop"]
+    assert loop["episodes"] == 2 and sum(loop["reasons"].values()) == 2 and 0 <= loop["successes"] <= 2
