@@ -19,8 +19,14 @@ writes the same text from the env's state each step and decodes the 7 action tok
     python tools/state_text_policy.py --init data/base_world/checkpoints/openvla-mini-KEY-towers-KEY-language-KEY \\
         --tokenizer data/base_world/tokenizer --episodes 480 --steps 3000 --eval_episodes 20 --out runs/state_text
 
-If this policy acts (a success rate, a steering margin), the LLM can learn the task from what
-the image holds, and the base's gap is perception; if it does not, more perception will not help.
+With `--scene tokens` the state is given as the image is, as vectors in the LLM's embedding space
+instead of digits: one token per object (colour and kind one-hot, position, yaw) and one for the
+gripper (position, yaw, opening, whether it holds something), each mapped by a two-layer MLP (the
+projector's shape) trained with the LLM. Text makes the LLM compare numbers written in BPE digits;
+tokens give it the continuous positions the image tokens would.
+
+If this policy acts (a success rate), the LLM can learn the task from what a perfect image reading
+holds, and the base's gap is perception; if it does not, more perception will not close it.
 """
 
 from __future__ import annotations
@@ -37,10 +43,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ecot_jax.sim.env import TabletopEnv  # noqa: E402
 from ecot_jax.sim.expert import Expert, noise_scale  # noqa: E402
+from ecot_jax.sim.splits import TRAIN_OBJECTS  # noqa: E402
 from ecot_jax.sim.tasks import make_suite, sample_task  # noqa: E402
+from ecot_jax.sim.world import COLOURS, CONTAINER_KINDS, PICKABLE_KINDS  # noqa: E402
 
 RECOVERY_NOISE = 0.25          # x the expert's full step, as the base world's recovery data
 MAX_RECORDED_STEPS = 200
+SCENES = ("text", "tokens")
+SLOTS = TRAIN_OBJECTS[1] + 1   # scene tokens: the most objects a training scene has, then the gripper
+KINDS = PICKABLE_KINDS + CONTAINER_KINDS
+COLOUR_NAMES = tuple(COLOURS)
+WHERE = 2 + len(COLOUR_NAMES) + len(KINDS)     # a scene token's features: present, gripper, colour, kind, then
+FEATURES = WHERE + 6 + 2                       # position (3), yaw (3), opening and holding
 
 
 def state_text(state) -> str:
@@ -65,8 +79,41 @@ def _mm(position) -> str:
     return " ".join(str(round(1000 * float(v))) for v in position[:3])
 
 
-def record(seeds, action_noise: float) -> list[tuple[str, str, np.ndarray]]:
-    """(scene text, instruction, clean expert action f32[7]) per step of the expert's episodes at
+def state_features(state) -> np.ndarray:
+    """f32[SLOTS, FEATURES]: one row per object (in scene order), empty rows, then the gripper's.
+    A row: present, is the gripper, colour one-hot, kind one-hot, position (decimetres), yaw as
+    (yaw, sin 4 yaw, cos 4 yaw) (a block looks the same every quarter turn), then the gripper's
+    opening and whether it holds something.
+
+    >>> from ecot_jax.sim.dynamics import SimState
+    >>> from ecot_jax.sim.world import TableObject
+    >>> rows = state_features(SimState.initial([TableObject("ball", "blue", (0.3, -0.05, 0.0))], [0.3, 0.0, 0.15, 0, 0, 0]))
+    >>> rows.shape == (SLOTS, FEATURES), rows[:, 0].tolist(), rows[-1, :2].tolist(), rows[-1, -2:].tolist()
+    (True, [1.0, 0.0, 0.0, 0.0, 0.0, 1.0], [1.0, 1.0], [1.0, 0.0])
+    >>> rows[0, WHERE:WHERE + 3].round(2).tolist()
+    [3.0, -0.5, 0.0]
+    """
+    if len(state.objects) > SLOTS - 1:
+        raise ValueError(f"a scene of {len(state.objects)} objects has more than the {SLOTS - 1} scene tokens; "
+                         f"state tokens cover training scenes ({TRAIN_OBJECTS[0]}-{TRAIN_OBJECTS[1]} objects)")
+    rows = np.zeros((SLOTS, FEATURES), np.float32)
+
+    def place(row, position, yaw):
+        rows[row, WHERE:WHERE + 6] = [*(10.0 * np.asarray(position[:3], np.float64)), yaw, np.sin(4 * yaw), np.cos(4 * yaw)]
+
+    for i, obj in enumerate(state.objects):
+        rows[i, 0] = 1.0
+        rows[i, 2 + COLOUR_NAMES.index(obj.colour)] = 1.0
+        rows[i, 2 + len(COLOUR_NAMES) + KINDS.index(obj.kind)] = 1.0
+        place(i, obj.position, obj.yaw)
+    rows[-1, :2] = 1.0
+    place(-1, state.pose[:3], state.pose[5])
+    rows[-1, -2:] = [state.opening, 0.0 if state.held is None else 1.0]
+    return rows
+
+
+def record(seeds, action_noise: float) -> list[tuple[object, str, np.ndarray]]:
+    """(simulator state, instruction, clean expert action f32[7]) per step of the expert's episodes at
     `seeds` (training tasks), executed with `action_noise` x the step of Gaussian noise."""
     env = TabletopEnv(render=False, end_on_success=False, max_steps=MAX_RECORDED_STEPS)
     scale = noise_scale(action_noise)
@@ -79,7 +126,7 @@ def record(seeds, action_noise: float) -> list[tuple[str, str, np.ndarray]]:
             action, phase = expert.act(env.state)
             if phase == "done":
                 break
-            rows.append((state_text(env.state), task.instruction, action.astype(np.float32)))
+            rows.append((env.state.copy(), task.instruction, action.astype(np.float32)))
             env.step(action.astype(np.float64) + noise.normal(0.0, 1.0, 7) * scale)
             if env.done:
                 break
@@ -93,48 +140,69 @@ def statistics(actions: np.ndarray) -> dict:
             "std": actions.std(0).tolist(), "mask": [True] * 6 + [False]}
 
 
-class TextRows:
-    """Token rows `[BOS] scene prompt ▁ actions EOS`, loss on the action ids and EOS."""
+class SceneRows:
+    """Token rows `[BOS] scene prompt ▁ actions EOS`, loss on the action ids and EOS. The scene is
+    its text's tokens (`--scene text`) or SLOTS placeholder ids that the state tokens replace."""
 
-    def __init__(self, tokenizer, max_len: int):
+    def __init__(self, tokenizer, max_len: int, scene: str = "text"):
         from ecot_jax.text.actions import ActionTokenizer
         from ecot_jax.text.batches import TokenBatcher
 
-        self.tokenizer, self.max_len = tokenizer, max_len
+        if scene not in SCENES:
+            raise ValueError(f"unknown --scene {scene!r}; choose one of {SCENES}")
+        self.tokenizer, self.max_len, self.scene = tokenizer, max_len, scene
         self.actions = ActionTokenizer.for_tokenizer(tokenizer)
         self.batcher = TokenBatcher(tokenizer, max_len, "pure", self.actions, action_tag=False)
 
-    def build(self, scenes, instructions, action_ids) -> dict[str, np.ndarray]:
+    def build(self, states, instructions, action_ids) -> dict[str, np.ndarray]:
+        """`{"tokens", "token_mask", "loss_mask"}` [N, max_len], and `"features"` f32[N, SLOTS, FEATURES]
+        with `--scene tokens`."""
         batch = self.batcher.robot(list(instructions), [""] * len(instructions), np.asarray(action_ids))
         if batch.dropped.any():
             raise ValueError(f"a prompt does not fit --max_len {self.max_len}: {instructions[int(np.argmax(batch.dropped))]!r}")
-        scene_ids = self.tokenizer(list(scenes), add_special_tokens=False)["input_ids"]
-        out = {"tokens": np.full((len(scenes), self.max_len), self.tokenizer.pad_token_id, np.int32),
-               "token_mask": np.zeros((len(scenes), self.max_len), bool),
-               "loss_mask": np.zeros((len(scenes), self.max_len), bool)}
+        if self.scene == "text":
+            scene_ids = self.tokenizer([state_text(s) for s in states], add_special_tokens=False)["input_ids"]
+        else:
+            scene_ids = [[self.tokenizer.pad_token_id] * SLOTS] * len(states)
+        out = {"tokens": np.full((len(states), self.max_len), self.tokenizer.pad_token_id, np.int32),
+               "token_mask": np.zeros((len(states), self.max_len), bool),
+               "loss_mask": np.zeros((len(states), self.max_len), bool)}
         for r, ids in enumerate(scene_ids):
             n = int(batch.token_mask[r].sum())
             row = np.concatenate([batch.tokens[r, :1], ids, batch.tokens[r, 1:n]])
             if len(row) > self.max_len:
-                raise ValueError(f"a row of {len(row)} tokens exceeds --max_len {self.max_len}: {scenes[r][:80]!r}")
+                raise ValueError(f"a row of {len(row)} tokens exceeds --max_len {self.max_len}: {state_text(states[r])[:80]!r}")
             targets = np.concatenate([[False], np.zeros(len(ids), bool), batch.loss_mask[r, 1:n]])
             out["tokens"][r, :len(row)], out["token_mask"][r, :len(row)], out["loss_mask"][r, :len(row)] = row, True, targets
+        if self.scene == "tokens":
+            out["features"] = np.stack([state_features(s) for s in states])
         return out
+
+
+def scene_mlp(key, width: int) -> dict:
+    """The state tokens' map into the LLM's width: two layers, as the projector's."""
+    import jax
+
+    k1, k2 = jax.random.split(key)
+    hidden = 4 * width
+    return {"w1": jax.random.normal(k1, (FEATURES, hidden)) * FEATURES ** -0.5, "b1": np.zeros(hidden, np.float32),
+            "w2": jax.random.normal(k2, (hidden, width)) * hidden ** -0.5, "b2": np.zeros(width, np.float32)}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--init", required=True, help="a checkpoint whose LLM starts the policy (the language stage's)")
     parser.add_argument("--tokenizer", required=True, help="the world's tokenizer directory")
+    parser.add_argument("--scene", default="text", choices=SCENES, help="the state as text or as scene tokens")
     parser.add_argument("--episodes", type=int, default=480, help="clean expert episodes (and as many noisy ones)")
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--learning_rate", type=float, default=2e-3)
-    parser.add_argument("--max_len", type=int, default=224)
+    parser.add_argument("--max_len", type=int, default=0, help="tokens per row (0: the longest training row's, plus 16 with text)")
     parser.add_argument("--eval_episodes", type=int, default=20)
     parser.add_argument("--eval_max_steps", type=int, default=72, help="steps per closed-loop episode (the closed loop's 72)")
     parser.add_argument("--eval_every", type=int, default=0, help="also run the closed loop every N steps (0: at the end)")
-    parser.add_argument("--out", required=True, help="where the report (and the trained LLM) go")
+    parser.add_argument("--out", required=True, help="where report.json goes")
     args = parser.parse_args(argv)
 
     import jax
@@ -150,27 +218,43 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     began = time.perf_counter()
     rows = record(range(args.episodes), 0.0) + record(range(10_000, 10_000 + args.episodes), RECOVERY_NOISE)
-    scenes, instructions, actions = zip(*rows)
+    states, instructions, actions = zip(*rows)
     actions = np.stack(actions)
     stats = statistics(actions)
     tokenizer = load_tokenizer(args.tokenizer)
-    text_rows = TextRows(tokenizer, args.max_len)
-    data = text_rows.build(scenes, instructions, text_rows.actions.encode(normalize_actions(actions, stats)))
+    scene_rows = SceneRows(tokenizer, 512, args.scene)
+    data = scene_rows.build(states, instructions, scene_rows.actions.encode(normalize_actions(actions, stats)))
     lengths = data["token_mask"].sum(1)
+    # a closed-loop state may write a few more digits than any training row
+    max_len = args.max_len or int(lengths.max()) + (16 if args.scene == "text" else 0)
+    if lengths.max() > max_len:
+        raise ValueError(f"a row of {lengths.max()} tokens exceeds --max_len {max_len}")
+    scene_rows.max_len = max_len
+    data = {k: v[:, :max_len] if k != "features" else v for k, v in data.items()}
     print(f"{len(rows)} rows from {2 * args.episodes} episodes in {time.perf_counter() - began:.0f} s; tokens per "
-          f"row median {np.median(lengths):.0f}, max {lengths.max()}; e.g. {scenes[0]!r}", flush=True)
+          f"row median {np.median(lengths):.0f}, max {lengths.max()}; e.g. {state_text(states[0])!r}", flush=True)
 
     params, meta = load_checkpoint(args.init)
     model = VLA(meta.model.replace(dtype="float32"))
 
-    def text_logits(module, tokens, mask):
+    def logits_of(module, tokens, mask, scene_embeddings):
         positions = jnp.maximum(jnp.cumsum(mask, axis=1, dtype=jnp.int32) - 1, 0)
-        hidden, _ = module.llm.hidden_states(module.llm.embed(tokens), positions, mask)
+        embeds = module.llm.embed(tokens)
+        if scene_embeddings is not None:
+            embeds = embeds.at[:, 1:1 + SLOTS].set(scene_embeddings.astype(embeds.dtype))
+        hidden, _ = module.llm.hidden_states(embeds, positions, mask)
         return module.llm.lm_logits(hidden)
 
-    def loss_fn(llm, batch):
-        logits = model.apply({"params": {**params, "llm": llm}}, batch["tokens"], batch["token_mask"],
-                             method=text_logits)[:, :-1]
+    def forward(train, batch):
+        scene = None
+        if "scene" in train:
+            mlp = train["scene"]
+            scene = jax.nn.gelu(batch["features"] @ mlp["w1"] + mlp["b1"]) @ mlp["w2"] + mlp["b2"]
+        return model.apply({"params": {**params, "llm": train["llm"]}}, batch["tokens"], batch["token_mask"], scene,
+                           method=logits_of)
+
+    def loss_fn(train, batch):
+        logits = forward(train, batch)[:, :-1]
         targets, weight = batch["tokens"][:, 1:], batch["loss_mask"][:, 1:]
         ce = optax.softmax_cross_entropy_with_integer_labels(logits, targets)
         count = jnp.maximum(weight.sum(), 1)
@@ -178,47 +262,45 @@ def main(argv=None) -> int:
 
     schedule = optax.warmup_cosine_decay_schedule(0.0, args.learning_rate, min(300, args.steps // 10 + 1), args.steps)
     optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(schedule, weight_decay=0.0))
-    llm = params["llm"]
-    opt_state = optimizer.init(llm)
+    train = {"llm": params["llm"]}
+    if args.scene == "tokens":
+        train["scene"] = scene_mlp(jax.random.PRNGKey(0), meta.model.llm.width)
+    opt_state = optimizer.init(train)
 
     @jax.jit
-    def step(llm, opt_state, batch):
-        (loss, accuracy), grads = jax.value_and_grad(loss_fn, has_aux=True)(llm, batch)
-        updates, opt_state = optimizer.update(grads, opt_state, llm)
-        return optax.apply_updates(llm, updates), opt_state, loss, accuracy
+    def step(train, opt_state, batch):
+        (loss, accuracy), grads = jax.value_and_grad(loss_fn, has_aux=True)(train, batch)
+        updates, opt_state = optimizer.update(grads, opt_state, train)
+        return optax.apply_updates(train, updates), opt_state, loss, accuracy
 
-    first, last = text_rows.actions.first_id, text_rows.actions.last_id
+    first, last = scene_rows.actions.first_id, scene_rows.actions.last_id
 
     @jax.jit
-    def next_action_id(llm, tokens, mask, at):
-        logits = model.apply({"params": {**params, "llm": llm}}, tokens, mask, method=text_logits)
-        logits = jnp.take_along_axis(logits, at[:, None, None], axis=1)[:, 0]
+    def next_action_id(train, batch, at):
+        logits = jnp.take_along_axis(forward(train, batch), at[:, None, None], axis=1)[:, 0]
         ids = jnp.arange(logits.shape[-1])
         return jnp.where((ids >= first) & (ids <= last), logits, -jnp.inf).argmax(-1)
 
-    def closed_loop(llm, episodes: int) -> dict:
-        """Greedy 7-token answers from the env's state text, `episodes` of in_distribution/train in lockstep."""
+    def closed_loop(train, episodes: int) -> dict:
+        """Greedy 7-token answers from the env's state, `episodes` of in_distribution/train in lockstep."""
         suite = make_suite("in_distribution", "train", episodes)
         envs = [TabletopEnv(render=False, max_steps=args.eval_max_steps) for _ in suite]
         for env, (seed, task) in zip(envs, suite):
             env.reset(seed, task)
-        dummy = np.zeros((1, 7), np.int32) + first
         while not all(env.done for env in envs):
             live = [env for env in envs if not env.done]
-            built = [text_rows.build([state_text(env.state)], [env.task.instruction], dummy) for env in live]
-            tokens = np.concatenate([b["tokens"] for b in built])
-            mask = np.concatenate([b["token_mask"] for b in built])
-            starts = np.array([int(np.argmax(b["loss_mask"][0])) for b in built])   # the first action id
+            dummy = np.full((len(live), 7), first, np.int32)
+            batch = scene_rows.build([env.state for env in live], [env.task.instruction for env in live], dummy)
+            starts = batch["loss_mask"].argmax(1)                                   # the first action id
+            rows_at = np.arange(len(live))
             for k in range(7):
-                at = starts + k - 1
-                chosen = np.asarray(next_action_id(llm, tokens, mask, jnp.asarray(at)))
-                tokens[np.arange(len(live)), starts + k] = chosen
-            normalised = text_rows.actions.decode(tokens[np.arange(len(live))[:, None], starts[:, None] + np.arange(7)])
+                chosen = np.asarray(next_action_id(train, batch, jnp.asarray(starts + k - 1)))
+                batch["tokens"][rows_at, starts + k] = chosen
+            normalised = scene_rows.actions.decode(batch["tokens"][rows_at[:, None], starts[:, None] + np.arange(7)])
             for env, action in zip(live, unnormalize_actions(normalised, stats)):
                 env.step(action.astype(np.float64))
         reasons = [env._end_reason() or "timeout" for env in envs]
-        successes = sum(env.success() for env in envs)
-        return {"episodes": len(envs), "successes": int(successes),
+        return {"episodes": len(envs), "successes": int(sum(env.success() for env in envs)),
                 "reasons": {r: reasons.count(r) for r in sorted(set(reasons))},
                 "final_distance_cm_median": float(np.median([100 * env.target_distance() for env in envs]))}
 
@@ -227,13 +309,13 @@ def main(argv=None) -> int:
     began = time.perf_counter()
     for index in range(args.steps):
         pick = rng.integers(0, len(rows), args.batch)
-        llm, opt_state, loss, accuracy = step(llm, opt_state, {k: v[pick] for k, v in data.items()})
+        train, opt_state, loss, accuracy = step(train, opt_state, {k: v[pick] for k, v in data.items()})
         done = index + 1
         if done % 100 == 0 or done == args.steps:
             rate = done / (time.perf_counter() - began)
             entry = {"step": done, "loss": float(loss), "action_accuracy": float(accuracy)}
             if done == args.steps or (args.eval_every and done % args.eval_every == 0):
-                entry["closed_loop"] = closed_loop(llm, args.eval_episodes)
+                entry["closed_loop"] = closed_loop(train, args.eval_episodes)
             report["log"].append(entry)
             print(f"step {done}/{args.steps}: loss {entry['loss']:.3f}, action token accuracy {entry['action_accuracy']:.3f}; "
                   f"{rate:.2f} steps/s, ETA {(args.steps - done) / rate / 60:.0f} min"
