@@ -19,7 +19,7 @@ def test_doctests(load_tool):
 
 def test_clean_rows_are_the_experts_recorded_episode(load_tool):
     tool = load_tool("state_text_policy")
-    rows = [(tool.state_text(state), instruction, action) for state, instruction, action in tool.record([4], 0.0)]
+    rows = [(tool.state_text(state), instruction, action) for state, instruction, action, _ in tool.record([4], 0.0)]
     task = sample_task(np.random.default_rng([4, 31]), "training")
     episode = record_episode(TabletopEnv(render=False), 4, task)
     assert [instruction for _, instruction, _ in rows] == [task.instruction] * len(rows)
@@ -30,7 +30,7 @@ def test_clean_rows_are_the_experts_recorded_episode(load_tool):
     assert carrying and all(f"holding {task.target.phrase}" in text for text in carrying)
     assert "holding nothing" in rows[0][0]
     # under noise the executed path leaves the clean one, the labels stay the expert's
-    noisy = [(tool.state_text(state), i, a) for state, i, a in tool.record([4], 0.25)]
+    noisy = [(tool.state_text(state), i, a) for state, i, a, _ in tool.record([4], 0.25)]
     assert [t for t, _, _ in noisy][:3] != [t for t, _, _ in rows][:3]
 
 
@@ -60,9 +60,12 @@ def test_it_trains_and_runs_its_closed_loop(load_tool, random_checkpoint_dir, ti
     tool = load_tool("state_text_policy")
     assert tool.main(["--init", str(random_checkpoint_dir), "--tokenizer", str(tiny_tokenizer_dir), "--episodes", "1",
                       "--scene", scene, "--steps", "2", "--batch", "4", "--eval_episodes", "2",
-                      "--eval_max_steps", "2", "--out", str(tmp_path)]) == 0
+                      "--eval_max_steps", "2", "--held_out_episodes", "1", "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "report.json").read_text())
     (last,) = report["log"]
     assert last["step"] == 2 and np.isfinite(last["loss"]) and 0 <= last["action_accuracy"] <= 1
+    held = last["held_out"]
+    assert held["frames"] > 10 and 0 <= held["whole"] <= min(held["axes"].values()) <= 1
+    assert set(held["phases"]) >= {"approach", "carry"}
     loop = last["closed_loop"]
     assert loop["episodes"] == 2 and sum(loop["reasons"].values()) == 2 and 0 <= loop["successes"] <= 2

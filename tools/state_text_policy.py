@@ -50,6 +50,7 @@ from ecot_jax.sim.world import COLOURS, CONTAINER_KINDS, PICKABLE_KINDS  # noqa:
 RECOVERY_NOISE = 0.25          # x the expert's full step, as the base world's recovery data
 MAX_RECORDED_STEPS = 200
 SCENES = ("text", "tokens")
+AXES = {0: "x", 1: "y", 2: "z", 5: "yaw", 6: "gripper"}   # the action dims that move (roll and pitch never do)
 SLOTS = TRAIN_OBJECTS[1] + 1   # scene tokens: the most objects a training scene has, then the gripper
 KINDS = PICKABLE_KINDS + CONTAINER_KINDS
 COLOUR_NAMES = tuple(COLOURS)
@@ -112,8 +113,8 @@ def state_features(state) -> np.ndarray:
     return rows
 
 
-def record(seeds, action_noise: float) -> list[tuple[object, str, np.ndarray]]:
-    """(simulator state, instruction, clean expert action f32[7]) per step of the expert's episodes at
+def record(seeds, action_noise: float) -> list[tuple[object, str, np.ndarray, str]]:
+    """(simulator state, instruction, clean expert action f32[7], its phase) per step of the expert's episodes at
     `seeds` (training tasks), executed with `action_noise` x the step of Gaussian noise."""
     env = TabletopEnv(render=False, end_on_success=False, max_steps=MAX_RECORDED_STEPS)
     scale = noise_scale(action_noise)
@@ -126,7 +127,7 @@ def record(seeds, action_noise: float) -> list[tuple[object, str, np.ndarray]]:
             action, phase = expert.act(env.state)
             if phase == "done":
                 break
-            rows.append((env.state.copy(), task.instruction, action.astype(np.float32)))
+            rows.append((env.state.copy(), task.instruction, action.astype(np.float32), phase))
             env.step(action.astype(np.float64) + noise.normal(0.0, 1.0, 7) * scale)
             if env.done:
                 break
@@ -202,6 +203,7 @@ def main(argv=None) -> int:
     parser.add_argument("--eval_episodes", type=int, default=20)
     parser.add_argument("--eval_max_steps", type=int, default=72, help="steps per closed-loop episode (the closed loop's 72)")
     parser.add_argument("--eval_every", type=int, default=0, help="also run the closed loop every N steps (0: at the end)")
+    parser.add_argument("--held_out_episodes", type=int, default=40, help="clean episodes of other seeds, teacher-forced")
     parser.add_argument("--out", required=True, help="where report.json goes")
     args = parser.parse_args(argv)
 
@@ -218,7 +220,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     began = time.perf_counter()
     rows = record(range(args.episodes), 0.0) + record(range(10_000, 10_000 + args.episodes), RECOVERY_NOISE)
-    states, instructions, actions = zip(*rows)
+    states, instructions, actions, _ = zip(*rows)
     actions = np.stack(actions)
     stats = statistics(actions)
     tokenizer = load_tokenizer(args.tokenizer)
@@ -274,6 +276,37 @@ def main(argv=None) -> int:
         return optax.apply_updates(train, updates), opt_state, loss, accuracy
 
     first, last = scene_rows.actions.first_id, scene_rows.actions.last_id
+    held_rows = record(range(20_000, 20_000 + args.held_out_episodes), 0.0)
+    held_states, held_instructions, held_actions, held_phases = zip(*held_rows)
+    held_ids = scene_rows.actions.encode(normalize_actions(np.stack(held_actions), stats))
+    held = scene_rows.build(held_states, held_instructions, held_ids)
+    held_starts = held["loss_mask"].argmax(1)
+
+    @jax.jit
+    def answered_ids(train, batch, starts):
+        """int[B, 7]: the argmax id at each action position, teacher-forced."""
+        logits = forward(train, batch)
+        at = starts[:, None] + jnp.arange(7)[None] - 1
+        return jnp.take_along_axis(logits, at[..., None], axis=1).argmax(-1)
+
+    def held_out(train) -> dict:
+        """Teacher-forced on the held-out clean episodes: the share of frames answered whole (all
+        seven ids right) and per axis, per phase of the expert's plan."""
+        answers = []
+        for start in range(0, len(held_rows), 64):
+            chunk = {k: v[start:start + 64] for k, v in held.items()}
+            pad = 64 - len(chunk["tokens"])
+            chunk = {k: np.concatenate([v, np.repeat(v[:1], pad, 0)]) for k, v in chunk.items()}
+            starts = np.concatenate([held_starts[start:start + 64], np.repeat(held_starts[start:start + 1], pad)])
+            answers.append(np.asarray(answered_ids(train, chunk, jnp.asarray(starts)))[:64 - pad])
+        right = np.concatenate(answers) == held_ids                                  # bool[N, 7]
+        phases = np.array(held_phases)
+        table = {"frames": len(right), "whole": float(right.all(1).mean()),
+                 "axes": {axis: float(right[:, i].mean()) for i, axis in AXES.items()}}
+        table["phases"] = {phase: {"frames": int((phases == phase).sum()), "whole": float(right[phases == phase].all(1).mean()),
+                                   **{axis: float(right[phases == phase, i].mean()) for i, axis in AXES.items()}}
+                           for phase in sorted(set(held_phases))}
+        return table
 
     @jax.jit
     def next_action_id(train, batch, at):
@@ -315,11 +348,14 @@ def main(argv=None) -> int:
             rate = done / (time.perf_counter() - began)
             entry = {"step": done, "loss": float(loss), "action_accuracy": float(accuracy)}
             if done == args.steps or (args.eval_every and done % args.eval_every == 0):
+                entry["held_out"] = held_out(train)
                 entry["closed_loop"] = closed_loop(train, args.eval_episodes)
             report["log"].append(entry)
             print(f"step {done}/{args.steps}: loss {entry['loss']:.3f}, action token accuracy {entry['action_accuracy']:.3f}; "
                   f"{rate:.2f} steps/s, ETA {(args.steps - done) / rate / 60:.0f} min"
-                  + (f"; closed loop {entry['closed_loop']}" if "closed_loop" in entry else ""), flush=True)
+                  + (f"; held out: whole {entry['held_out']['whole']:.3f}, per axis "
+                     f"{ {k: round(v, 3) for k, v in entry['held_out']['axes'].items()} }; closed loop {entry['closed_loop']}"
+                     if "closed_loop" in entry else ""), flush=True)
             (out / "report.json").write_text(json.dumps(report, indent=1))
     return 0
 
