@@ -23,9 +23,10 @@ def test_clean_rows_are_the_experts_recorded_episode(load_tool):
     task = sample_task(np.random.default_rng([4, 31]), "training")
     episode = record_episode(TabletopEnv(render=False), 4, task)
     assert [instruction for _, instruction, _ in rows] == [task.instruction] * len(rows)
-    # every recorded step but the final "done" one, with the same clean actions
-    assert len(rows) == episode.num_steps - 1
-    np.testing.assert_allclose(np.stack([a for _, _, a in rows]), episode.actions[:-1], atol=1e-6)
+    # every recorded step but the first ("wait", dropped as the Bridge transform drops it) and the
+    # final "done" one, with the same clean actions
+    assert episode.phases[0] == "wait" and len(rows) == episode.num_steps - 2
+    np.testing.assert_allclose(np.stack([a for _, _, a in rows]), episode.actions[1:-1], atol=1e-6)
     carrying = [text for (text, _, _), phase in zip(rows, episode.phases) if phase == "carry"]
     assert carrying and all(f"holding {task.target.phrase}" in text for text in carrying)
     assert "holding nothing" in rows[0][0]

@@ -115,7 +115,7 @@ def state_features(state) -> np.ndarray:
 
 def record(seeds, action_noise: float) -> list[tuple[object, str, np.ndarray, str]]:
     """(simulator state, instruction, clean expert action f32[7], its phase) per step of the expert's episodes at
-    `seeds` (training tasks), executed with `action_noise` x the step of Gaussian noise."""
+    `seeds` (training tasks) but the first ("wait"), executed with `action_noise` x the step of Gaussian noise."""
     env = TabletopEnv(render=False, end_on_success=False, max_steps=MAX_RECORDED_STEPS)
     scale = noise_scale(action_noise)
     rows = []
@@ -127,7 +127,11 @@ def record(seeds, action_noise: float) -> list[tuple[object, str, np.ndarray, st
             action, phase = expert.act(env.state)
             if phase == "done":
                 break
-            rows.append((env.state.copy(), task.instruction, action.astype(np.float32), phase))
+            if phase != "wait":
+                # The first step's "wait" (a zero action, as Bridge's first frame) is dropped, as the
+                # Bridge transform drops it: its state is the start state, which a zero action
+                # leaves as it is, so a policy that learned it would wait there for good.
+                rows.append((env.state.copy(), task.instruction, action.astype(np.float32), phase))
             env.step(action.astype(np.float64) + noise.normal(0.0, 1.0, 7) * scale)
             if env.done:
                 break
