@@ -49,13 +49,13 @@ from ecot_jax.sim.world import COLOURS, CONTAINER_KINDS, PICKABLE_KINDS  # noqa:
 
 RECOVERY_NOISE = 0.25          # x the expert's full step, as the base world's recovery data
 MAX_RECORDED_STEPS = 200
-SCENES = ("text", "tokens")
+SCENES = ("text", "tokens", "tokens_relative")
 AXES = {0: "x", 1: "y", 2: "z", 5: "yaw", 6: "gripper"}   # the action dims that move (roll and pitch never do)
 SLOTS = TRAIN_OBJECTS[1] + 1   # scene tokens: the most objects a training scene has, then the gripper
 KINDS = PICKABLE_KINDS + CONTAINER_KINDS
 COLOUR_NAMES = tuple(COLOURS)
 WHERE = 2 + len(COLOUR_NAMES) + len(KINDS)     # a scene token's features: present, gripper, colour, kind, then
-FEATURES = WHERE + 6 + 2                       # position (3), yaw (3), opening and holding
+FEATURES = WHERE + 6 + 2 + 6                   # position (3), yaw (3), opening and holding, offsets (6)
 
 
 def state_text(state) -> str:
@@ -80,16 +80,18 @@ def _mm(position) -> str:
     return " ".join(str(round(1000 * float(v))) for v in position[:3])
 
 
-def state_features(state) -> np.ndarray:
+def state_features(state, task=None) -> np.ndarray:
     """f32[SLOTS, FEATURES]: one row per object (in scene order), empty rows, then the gripper's.
     A row: present, is the gripper, colour one-hot, kind one-hot, position (decimetres), yaw as
     (yaw, sin 4 yaw, cos 4 yaw) (a block looks the same every quarter turn), then the gripper's
-    opening and whether it holds something.
+    opening and whether it holds something. With `task` (`--scene tokens_relative`, privileged:
+    it says which objects the instruction names) the gripper's row ends with the target's and the
+    container's offsets from the tool point (decimetres); else those are 0.
 
     >>> from ecot_jax.sim.dynamics import SimState
     >>> from ecot_jax.sim.world import TableObject
     >>> rows = state_features(SimState.initial([TableObject("ball", "blue", (0.3, -0.05, 0.0))], [0.3, 0.0, 0.15, 0, 0, 0]))
-    >>> rows.shape == (SLOTS, FEATURES), rows[:, 0].tolist(), rows[-1, :2].tolist(), rows[-1, -2:].tolist()
+    >>> rows.shape == (SLOTS, FEATURES), rows[:, 0].tolist(), rows[-1, :2].tolist(), rows[-1, -8:-6].tolist()
     (True, [1.0, 0.0, 0.0, 0.0, 0.0, 1.0], [1.0, 1.0], [1.0, 0.0])
     >>> rows[0, WHERE:WHERE + 3].round(2).tolist()
     [3.0, -0.5, 0.0]
@@ -109,12 +111,15 @@ def state_features(state) -> np.ndarray:
         place(i, obj.position, obj.yaw)
     rows[-1, :2] = 1.0
     place(-1, state.pose[:3], state.pose[5])
-    rows[-1, -2:] = [state.opening, 0.0 if state.held is None else 1.0]
+    rows[-1, -8:-6] = [state.opening, 0.0 if state.held is None else 1.0]
+    if task is not None:
+        for column, index in ((-6, task.target_index), (-3, task.container_index)):
+            rows[-1, column:column + 3 or None] = 10.0 * (np.asarray(state.objects[index].position) - state.pose[:3])
     return rows
 
 
-def record(seeds, action_noise: float) -> list[tuple[object, str, np.ndarray, str]]:
-    """(simulator state, instruction, clean expert action f32[7], its phase) per step of the expert's episodes at
+def record(seeds, action_noise: float) -> list[tuple[object, object, np.ndarray, str]]:
+    """(simulator state, task, clean expert action f32[7], its phase) per step of the expert's episodes at
     `seeds` (training tasks) but the first ("wait"), executed with `action_noise` x the step of Gaussian noise."""
     env = TabletopEnv(render=False, end_on_success=False, max_steps=MAX_RECORDED_STEPS)
     scale = noise_scale(action_noise)
@@ -131,7 +136,7 @@ def record(seeds, action_noise: float) -> list[tuple[object, str, np.ndarray, st
                 # The first step's "wait" (a zero action, as Bridge's first frame) is dropped, as the
                 # Bridge transform drops it: its state is the start state, which a zero action
                 # leaves as it is, so a policy that learned it would wait there for good.
-                rows.append((env.state.copy(), task.instruction, action.astype(np.float32), phase))
+                rows.append((env.state.copy(), task, action.astype(np.float32), phase))
             env.step(action.astype(np.float64) + noise.normal(0.0, 1.0, 7) * scale)
             if env.done:
                 break
@@ -159,9 +164,10 @@ class SceneRows:
         self.actions = ActionTokenizer.for_tokenizer(tokenizer)
         self.batcher = TokenBatcher(tokenizer, max_len, "pure", self.actions, action_tag=False)
 
-    def build(self, states, instructions, action_ids) -> dict[str, np.ndarray]:
+    def build(self, states, tasks, action_ids) -> dict[str, np.ndarray]:
         """`{"tokens", "token_mask", "loss_mask"}` [N, max_len], and `"features"` f32[N, SLOTS, FEATURES]
-        with `--scene tokens`."""
+        with scene tokens."""
+        instructions = [task.instruction for task in tasks]
         batch = self.batcher.robot(list(instructions), [""] * len(instructions), np.asarray(action_ids))
         if batch.dropped.any():
             raise ValueError(f"a prompt does not fit --max_len {self.max_len}: {instructions[int(np.argmax(batch.dropped))]!r}")
@@ -179,8 +185,9 @@ class SceneRows:
                 raise ValueError(f"a row of {len(row)} tokens exceeds --max_len {self.max_len}: {state_text(states[r])[:80]!r}")
             targets = np.concatenate([[False], np.zeros(len(ids), bool), batch.loss_mask[r, 1:n]])
             out["tokens"][r, :len(row)], out["token_mask"][r, :len(row)], out["loss_mask"][r, :len(row)] = row, True, targets
-        if self.scene == "tokens":
-            out["features"] = np.stack([state_features(s) for s in states])
+        if self.scene != "text":
+            relative = self.scene == "tokens_relative"
+            out["features"] = np.stack([state_features(s, t if relative else None) for s, t in zip(states, tasks)])
         return out
 
 
@@ -224,12 +231,12 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     began = time.perf_counter()
     rows = record(range(args.episodes), 0.0) + record(range(10_000, 10_000 + args.episodes), RECOVERY_NOISE)
-    states, instructions, actions, _ = zip(*rows)
+    states, tasks, actions, _ = zip(*rows)
     actions = np.stack(actions)
     stats = statistics(actions)
     tokenizer = load_tokenizer(args.tokenizer)
     scene_rows = SceneRows(tokenizer, 512, args.scene)
-    data = scene_rows.build(states, instructions, scene_rows.actions.encode(normalize_actions(actions, stats)))
+    data = scene_rows.build(states, tasks, scene_rows.actions.encode(normalize_actions(actions, stats)))
     lengths = data["token_mask"].sum(1)
     # a closed-loop state may write a few more digits than any training row
     max_len = args.max_len or int(lengths.max()) + (16 if args.scene == "text" else 0)
@@ -269,7 +276,7 @@ def main(argv=None) -> int:
     schedule = optax.warmup_cosine_decay_schedule(0.0, args.learning_rate, min(300, args.steps // 10 + 1), args.steps)
     optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(schedule, weight_decay=0.0))
     train = {"llm": params["llm"]}
-    if args.scene == "tokens":
+    if args.scene != "text":
         train["scene"] = scene_mlp(jax.random.PRNGKey(0), meta.model.llm.width)
     opt_state = optimizer.init(train)
 
@@ -281,9 +288,9 @@ def main(argv=None) -> int:
 
     first, last = scene_rows.actions.first_id, scene_rows.actions.last_id
     held_rows = record(range(20_000, 20_000 + args.held_out_episodes), 0.0)
-    held_states, held_instructions, held_actions, held_phases = zip(*held_rows)
+    held_states, held_tasks, held_actions, held_phases = zip(*held_rows)
     held_ids = scene_rows.actions.encode(normalize_actions(np.stack(held_actions), stats))
-    held = scene_rows.build(held_states, held_instructions, held_ids)
+    held = scene_rows.build(held_states, held_tasks, held_ids)
     held_starts = held["loss_mask"].argmax(1)
 
     @jax.jit
@@ -327,7 +334,7 @@ def main(argv=None) -> int:
         while not all(env.done for env in envs):
             live = [env for env in envs if not env.done]
             dummy = np.full((len(live), 7), first, np.int32)
-            batch = scene_rows.build([env.state for env in live], [env.task.instruction for env in live], dummy)
+            batch = scene_rows.build([env.state for env in live], [env.task for env in live], dummy)
             starts = batch["loss_mask"].argmax(1)                                   # the first action id
             rows_at = np.arange(len(live))
             for k in range(7):
