@@ -58,6 +58,10 @@ def test_rows_put_the_scene_after_bos_and_train_only_the_actions(load_tool, tiny
     np.testing.assert_allclose(features[0, -1, -6:], [0.0, 0.1, -1.5, 1.0, -1.0, -1.5], atol=1e-6)
     np.testing.assert_array_equal(features[0, :, :-6], tool.state_features(state)[:, :-6])
     assert not tool.state_features(state)[:, -6:].any()
+    # not privileged: every object's own offset from the tool point, in its own row
+    own = tool.state_features(state, offsets=True)
+    np.testing.assert_allclose(own[:2, -6:-3], [[0.0, 0.1, -1.5], [1.0, -1.0, -1.5]], atol=1e-6)
+    assert not own[-1, -6:].any() and not own[:, -3:].any()
     with pytest.raises(ValueError, match="max_len"):
         tool.SceneRows(tiny_tokenizer, 20).build([state], [task], ids)
     with pytest.raises(ValueError, match="scene tokens"):

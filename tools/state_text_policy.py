@@ -49,7 +49,7 @@ from ecot_jax.sim.world import COLOURS, CONTAINER_KINDS, PICKABLE_KINDS  # noqa:
 
 RECOVERY_NOISE = 0.25          # x the expert's full step, as the base world's recovery data
 MAX_RECORDED_STEPS = 200
-SCENES = ("text", "tokens", "tokens_relative")
+SCENES = ("text", "tokens", "tokens_offsets", "tokens_relative")
 AXES = {0: "x", 1: "y", 2: "z", 5: "yaw", 6: "gripper"}   # the action dims that move (roll and pitch never do)
 SLOTS = TRAIN_OBJECTS[1] + 1   # scene tokens: the most objects a training scene has, then the gripper
 KINDS = PICKABLE_KINDS + CONTAINER_KINDS
@@ -80,13 +80,15 @@ def _mm(position) -> str:
     return " ".join(str(round(1000 * float(v))) for v in position[:3])
 
 
-def state_features(state, task=None) -> np.ndarray:
+def state_features(state, task=None, offsets: bool = False) -> np.ndarray:
     """f32[SLOTS, FEATURES]: one row per object (in scene order), empty rows, then the gripper's.
     A row: present, is the gripper, colour one-hot, kind one-hot, position (decimetres), yaw as
     (yaw, sin 4 yaw, cos 4 yaw) (a block looks the same every quarter turn), then the gripper's
     opening and whether it holds something. With `task` (`--scene tokens_relative`, privileged:
     it says which objects the instruction names) the gripper's row ends with the target's and the
-    container's offsets from the tool point (decimetres); else those are 0.
+    container's offsets from the tool point (decimetres); with `offsets` (`--scene tokens_offsets`,
+    not privileged) each object's row ends with its own offset from the tool point, as the vision
+    stage puts the gripper's offset in every patch's token; else those columns are 0.
 
     >>> from ecot_jax.sim.dynamics import SimState
     >>> from ecot_jax.sim.world import TableObject
@@ -112,6 +114,9 @@ def state_features(state, task=None) -> np.ndarray:
     rows[-1, :2] = 1.0
     place(-1, state.pose[:3], state.pose[5])
     rows[-1, -8:-6] = [state.opening, 0.0 if state.held is None else 1.0]
+    if offsets:
+        for i, obj in enumerate(state.objects):
+            rows[i, -6:-3] = 10.0 * (np.asarray(obj.position) - state.pose[:3])
     if task is not None:
         for column, index in ((-6, task.target_index), (-3, task.container_index)):
             rows[-1, column:column + 3 or None] = 10.0 * (np.asarray(state.objects[index].position) - state.pose[:3])
@@ -186,8 +191,8 @@ class SceneRows:
             targets = np.concatenate([[False], np.zeros(len(ids), bool), batch.loss_mask[r, 1:n]])
             out["tokens"][r, :len(row)], out["token_mask"][r, :len(row)], out["loss_mask"][r, :len(row)] = row, True, targets
         if self.scene != "text":
-            relative = self.scene == "tokens_relative"
-            out["features"] = np.stack([state_features(s, t if relative else None) for s, t in zip(states, tasks)])
+            relative, offsets = self.scene == "tokens_relative", self.scene == "tokens_offsets"
+            out["features"] = np.stack([state_features(s, t if relative else None, offsets) for s, t in zip(states, tasks)])
         return out
 
 
