@@ -70,7 +70,9 @@ def test_the_stage_trains_the_towers_only_and_learns(random_checkpoint_dir):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert metrics["final_loss"] < metrics["first_loss"]
     accuracy = metrics["held_out_cell_accuracy"]
+    error = accuracy.pop("gripper_offset_error_px")
     assert set(accuracy) == {"colour", "kind", "row", "column", "gripper_offset"} and all(0.0 <= v <= 1.0 for v in accuracy.values())
+    assert 0.0 <= error <= 2 * 56      # pixels per axis, on the small model's 56-px frame
     assert metrics["held_out_frames"] == SETTINGS.frames
 
 
@@ -156,7 +158,8 @@ def test_with_scene_summary_every_token_learns_the_scene_map(random_checkpoint_d
     params, meta = load_checkpoint(random_checkpoint_dir)
     settings = dataclasses.replace(SETTINGS, scene_summary=True)
     _, metrics = tower_pretrain.pretrain_towers(params, meta.model, settings, progress=False, log=lambda _: None)
-    accuracy = metrics["held_out_cell_accuracy"]
+    accuracy = dict(metrics["held_out_cell_accuracy"])
+    accuracy.pop("gripper_offset_error_px")
     assert {"summary_recall", "summary_precision", "gripper_cell"} <= set(accuracy)
     assert all(0.0 <= v <= 1.0 for v in accuracy.values())
     assert metrics["final_loss"] < metrics["first_loss"]
@@ -176,13 +179,42 @@ def test_with_gripper_state_every_token_learns_what_the_gripper_holds(random_che
     params, meta = load_checkpoint(random_checkpoint_dir)
     settings = dataclasses.replace(SETTINGS, gripper_state=True)
     _, metrics = tower_pretrain.pretrain_towers(params, meta.model, settings, progress=False, log=lambda _: None)
-    accuracy = metrics["held_out_cell_accuracy"]
+    accuracy = dict(metrics["held_out_cell_accuracy"])
+    accuracy.pop("gripper_offset_error_px")
     assert {"holding", "opening_quarter", "holding_share"} <= set(accuracy)
     assert all(0.0 <= v <= 1.0 for v in accuracy.values())
     assert 0.0 < accuracy["holding_share"] < 1.0     # the held-out renders hold an object in some frames only
     assert metrics["final_loss"] < metrics["first_loss"]
     config = _config(random_checkpoint_dir, "root", steps=SETTINGS.steps)
     config.tower_pretrain.gripper_state = True
+    assert tower_pretrain.settings_from_config(config.tower_pretrain) == settings
+    assert tower_pretrain.pretrained_dir(random_checkpoint_dir, settings, "root") != \
+        tower_pretrain.pretrained_dir(random_checkpoint_dir, SETTINGS, "root")
+
+
+def test_offsets_in_finer_units_keep_where_in_the_patch_the_gripper_is(random_checkpoint_dir):
+    """With offset_unit the head has as many offset classes as the finer unit needs, the stage
+    trains, and it keys its own cached init."""
+    import dataclasses
+
+    params, meta = load_checkpoint(random_checkpoint_dir)
+    tower = meta.model.dino or meta.model.siglip
+    unit = tower.patch_size // 2
+    settings = dataclasses.replace(SETTINGS, offset_unit=unit)
+    _, metrics = tower_pretrain.pretrain_towers(params, meta.model, settings, progress=False, log=lambda _: None)
+    assert metrics["final_loss"] < metrics["first_loss"]
+    assert 0.0 <= metrics["held_out_cell_accuracy"]["gripper_offset"] <= 1.0
+    per_side = tower.image_size // tower.patch_size
+    assert tower_targets.offset_classes(tower.patch_size, per_side, unit) == 2 * (2 * per_side - 1)
+    # the finer offsets say the same patch offset as the coarse ones, and where in the patch the gripper is
+    points = np.array([[3.0, 50.0], [30.0, 20.0]])
+    fine = tower_targets.gripper_offsets(points, tower.patch_size, per_side, unit)
+    coarse = tower_targets.gripper_offsets(points, tower.patch_size, per_side)
+    np.testing.assert_array_equal((fine - (per_side - 1) * 2) // 2, coarse - (per_side - 1))
+    with pytest.raises(ValueError, match="must divide"):
+        tower_targets.gripper_offsets(points, tower.patch_size, per_side, unit=tower.patch_size - 1)
+    config = _config(random_checkpoint_dir, "root", steps=SETTINGS.steps)
+    config.tower_pretrain.offset_unit = unit
     assert tower_pretrain.settings_from_config(config.tower_pretrain) == settings
     assert tower_pretrain.pretrained_dir(random_checkpoint_dir, settings, "root") != \
         tower_pretrain.pretrained_dir(random_checkpoint_dir, SETTINGS, "root")

@@ -33,7 +33,7 @@ import numpy as np
 from ecot_jax.training import stage_cache
 from ecot_jax.training.stage_cache import StageStopped, cached_stage, stage_dir, write_checkpoint  # noqa: F401 (re-exported)
 from ecot_jax.training.tower_targets import (CELL_PIXELS, COLOUR_CLASSES, KIND_CLASSES, OPENING_BINS, gripper_offsets,
-                                             gripper_state_targets, patch_cells, render_frames, scene_map)
+                                             gripper_state_targets, offset_classes, patch_cells, render_frames, scene_map)
 
 # Cells with something in them weigh this much more in the loss: most of a frame is table.
 OBJECT_WEIGHT = 4.0
@@ -60,6 +60,11 @@ class StageSettings:
     # linear R^2 of 0.31-0.35 (tools/gripper_state_probe.py). Every token answers, not only the
     # gripper's: the towers attend across patches, and the LLM need not first find the gripper.
     gripper_state: bool = False
+    # The gripper's offset from each patch in steps of this many pixels (0: whole patches). A move
+    # of the expert's is 1-3 cm and a patch spans about 7.6 cm at the target, so whole patches leave
+    # the last steps to an object unreadable; with perfect perception the mini LLM acts once each
+    # object's token says where the gripper is from it (tools/state_text_policy.py).
+    offset_unit: int = 0
 
 
 # --------------------------------------------------------------------------------- training
@@ -103,13 +108,13 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     summary = scene_map(colours, kinds, per_side)                             # bool[N, M, P]
     gripper_cell = np.clip(np.floor(tool_points / CELL_PIXELS), 0, grid - 1).astype(np.int32)  # [N, 2] (u, v)
     colours, kinds = patch_cells(colours, per_side), patch_cells(kinds, per_side)
-    offsets = gripper_offsets(tool_points, patch, per_side)                    # int32[N, P, 2]
+    offsets = gripper_offsets(tool_points, patch, per_side, settings.offset_unit)  # int32[N, P, 2]
     rows, columns = (np.indices((per_side, per_side)).reshape(2, -1))
 
     model = VLA(cfg)
     width = sum(getattr(cfg, name).width for name in towers)
     classes = len(COLOUR_CLASSES) + len(KIND_CLASSES)
-    reach = 2 * per_side - 1                    # gripper offsets -(per_side - 1) .. per_side - 1 patches
+    reach = offset_classes(patch, per_side, settings.offset_unit)              # gripper offset classes per axis
     parts = {"cells": cells * classes, "row": per_side, "column": per_side, "offset_u": reach, "offset_v": reach}
     if settings.scene_summary:
         parts.update(summary=summary.shape[1] * summary.shape[2], gripper_u=grid, gripper_v=grid)
@@ -184,11 +189,13 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
     def accuracy(train) -> dict:
         """Held-out accuracy: colour and kind over cells with something in them; row, column and
         the gripper offset (both axes right) over every patch; with `scene_summary` also the map's
-        recall and precision (over every token's map) and the gripper's cell (both axes right); with
+        recall and precision (over every token's map) and the gripper's cell (both axes right);
+        `gripper_offset_error_px`: the offset's mean error per axis in pixels; with
         `gripper_state` also holding and the opening's quarter (over every token) and the share of
         held-out frames that hold an object (what always answering "not holding" gets)."""
         hits = dict.fromkeys(("colour", "kind", "row", "column", "gripper_offset"), 0)
         occupied_cells = patches = 0
+        offset_error = 0.0
         found = marked = present = 0
         for start in range(settings.frames, settings.frames + held_out, 64):
             stop = min(start + 64, settings.frames + held_out)
@@ -200,6 +207,7 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
             hits["column"] += int((guess["column"] == columns).sum())
             hits["gripper_offset"] += int(((guess["offset_u"] == offsets[start:stop, :, 0])
                                            & (guess["offset_v"] == offsets[start:stop, :, 1])).sum())
+            offset_error += float(np.abs(np.stack([guess["offset_u"], guess["offset_v"]], -1) - offsets[start:stop]).sum())
             occupied_cells += int(occupied.sum())
             patches += guess["row"].size
             if settings.scene_summary:
@@ -216,6 +224,7 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
                     hits.setdefault(name, 0)
                     hits[name] += int((guess["holding" if column == 0 else "opening"] == truth[..., column]).sum())
         result = {name: hits[name] / max(occupied_cells if name in ("colour", "kind") else patches, 1) for name in hits}
+        result["gripper_offset_error_px"] = offset_error / max(2 * patches, 1) * (settings.offset_unit or patch)
         if settings.gripper_state:
             result["holding_share"] = float(state[settings.frames:, 0].mean())
         if settings.scene_summary:
@@ -245,7 +254,7 @@ def pretrain_towers(params: dict, model_config, settings: StageSettings, progres
                "first_loss": losses[0], "final_loss": losses[-1], "held_out_cell_accuracy": after, "seconds": time.perf_counter() - began}
     log(f"vision stage: held-out cell accuracy colour {after['colour']:.3f}, kind {after['kind']:.3f} "
         f"(cells with something in them); patch row {after['row']:.3f}, column {after['column']:.3f}, "
-        f"gripper offset {after['gripper_offset']:.3f}"
+        f"gripper offset {after['gripper_offset']:.3f} (off by {after['gripper_offset_error_px']:.1f} px per axis)"
         + (f"; scene map recall {after['summary_recall']:.3f}, precision {after['summary_precision']:.3f}, "
            f"gripper cell {after['gripper_cell']:.3f}" if settings.scene_summary else "")
         + (f"; holding {after['holding']:.3f} (always not: {1 - after['holding_share']:.3f}), opening quarter "

@@ -178,16 +178,34 @@ def gripper_state_targets(openings: np.ndarray, holding: np.ndarray) -> np.ndarr
     return np.stack([np.asarray(holding, np.int32), quarter.astype(np.int32)], -1)
 
 
-def gripper_offsets(tool_points: np.ndarray, patch: int, per_side: int) -> np.ndarray:
+def gripper_offsets(tool_points: np.ndarray, patch: int, per_side: int, unit: int = 0) -> np.ndarray:
     """f32[N, 2] tool points (model pixels) -> int32[N, P, 2]: for each patch, the gripper's offset
-    from the patch in whole patches along u and v, clipped to the image and shifted to class ids
-    0 .. 2 * per_side - 2 (per_side - 1 = the gripper's own patch).
+    from the patch along u and v in steps of `unit` pixels (0: whole patches), shifted to class ids
+    0 .. `offset_classes(...)` - 1. In whole patches the offset is the gripper's patch minus this
+    patch (per_side - 1 = the gripper's own patch); in finer units it is the gripper's `unit`-cell
+    minus this patch's first cell, so it also says where in its patch the gripper is.
 
     >>> gripper_offsets(np.array([[40.0, 10.0]]), patch=28, per_side=2)[0].tolist()  # gripper in patch (row 0, col 1)
     [[2, 1], [1, 1], [2, 0], [1, 0]]
+    >>> gripper_offsets(np.array([[40.0, 10.0]]), patch=28, per_side=2, unit=7)[0].tolist()  # cell (u 5, v 1); shift 4
+    [[9, 5], [5, 5], [9, 1], [5, 1]]
     """
+    unit = unit or patch
+    if patch % unit:
+        raise ValueError(f"the offset unit {unit} px must divide the patch size {patch}")
     rows, columns = np.indices((per_side, per_side)).reshape(2, -1)
-    gripper = np.clip(np.floor(tool_points / patch), 0, per_side - 1).astype(np.int32)    # [N, 2] (col, row)
-    du = gripper[:, None, 0] - columns[None, :]
-    dv = gripper[:, None, 1] - rows[None, :]
-    return np.stack([du, dv], -1) + (per_side - 1)
+    cells = per_side * patch // unit
+    gripper = np.clip(np.floor(tool_points / unit), 0, cells - 1).astype(np.int32)        # [N, 2] (u, v) in units
+    du = gripper[:, None, 0] - columns[None, :] * (patch // unit)
+    dv = gripper[:, None, 1] - rows[None, :] * (patch // unit)
+    return np.stack([du, dv], -1) + (per_side - 1) * (patch // unit)
+
+
+def offset_classes(patch: int, per_side: int, unit: int = 0) -> int:
+    """How many classes `gripper_offsets` uses per axis.
+
+    >>> offset_classes(28, 8), offset_classes(28, 8, unit=7)
+    (15, 60)
+    """
+    per_patch = patch // (unit or patch)
+    return per_side * per_patch + (per_side - 1) * per_patch

@@ -50,6 +50,9 @@ class AlignSettings:
     # and empty) or "close", and the `where` head also reads off the gripper's own tokens whether
     # it holds an object and its opening (in quarters).
     gripper_state: bool = False
+    # The `where` head's gripper offsets in steps of this many pixels (0: whole patches), as the
+    # vision stage's `offset_unit` (keep the two the same).
+    offset_unit: int = 0
 
 
 BACKGROUND_WORD = "table"
@@ -156,7 +159,8 @@ def align_projector(params: dict, meta, tokenizer, settings: AlignSettings, log=
     from ecot_jax.models.vla import VLA
     from ecot_jax.training.tower_pretrain import tower_tokens
     from ecot_jax.training.tower_targets import (CELL_PIXELS, COLOUR_CLASSES, KIND_CLASSES, OPENING_BINS,
-                                                 gripper_offsets, gripper_state_targets, patch_cells, render_frames)
+                                                 gripper_offsets, gripper_state_targets, offset_classes, patch_cells,
+                                                 render_frames)
 
     cfg = meta.model.replace(dtype="float32")
     tower = cfg.dino or cfg.siglip
@@ -177,8 +181,9 @@ def align_projector(params: dict, meta, tokenizer, settings: AlignSettings, log=
     # Where each patch is and where the gripper is from it, as the vision stage's head reads them
     # off the towers' tokens (`where` below keeps them readable off the projected tokens too).
     where = [np.broadcast_to(np.indices((per_side, per_side)).reshape(2, -1).T[None], (len(images), per_side ** 2, 2)),
-             gripper_offsets(tool_points, tower.patch_size, per_side)]
-    where_classes = (per_side, per_side, 2 * per_side - 1, 2 * per_side - 1)    # row, column, offset u, offset v
+             gripper_offsets(tool_points, tower.patch_size, per_side, settings.offset_unit)]
+    reach = offset_classes(tower.patch_size, per_side, settings.offset_unit)
+    where_classes = (per_side, per_side, reach, reach)                           # row, column, offset u, offset v
     if settings.gripper_state:
         # Read off the gripper's own patches only (-1 elsewhere: no loss): the projector maps each
         # patch on its own, so a patch away from the gripper cannot know what it holds.
