@@ -171,42 +171,25 @@ def test_with_scene_summary_every_token_learns_the_scene_map(random_checkpoint_d
         tower_pretrain.pretrained_dir(random_checkpoint_dir, SETTINGS, "root")
 
 
-def test_with_gripper_state_every_token_learns_what_the_gripper_holds(random_checkpoint_dir):
-    """Held-out holding and opening-quarter accuracy over every token, beside the majority share a
-    token that always answers "not holding" gets; it trains, and it keys its own cached init."""
-    import dataclasses
-
-    params, meta = load_checkpoint(random_checkpoint_dir)
-    settings = dataclasses.replace(SETTINGS, gripper_state=True)
-    _, metrics = tower_pretrain.pretrain_towers(params, meta.model, settings, progress=False, log=lambda _: None)
-    accuracy = dict(metrics["held_out_cell_accuracy"])
-    accuracy.pop("gripper_offset_error_px")
-    assert {"holding", "opening_quarter", "holding_share"} <= set(accuracy)
-    assert all(0.0 <= v <= 1.0 for v in accuracy.values())
-    assert 0.0 < accuracy["holding_share"] < 1.0     # the held-out renders hold an object in some frames only
-    assert metrics["final_loss"] < metrics["first_loss"]
-    config = _config(random_checkpoint_dir, "root", steps=SETTINGS.steps)
-    config.tower_pretrain.gripper_state = True
-    assert tower_pretrain.settings_from_config(config.tower_pretrain) == settings
-    assert tower_pretrain.pretrained_dir(random_checkpoint_dir, settings, "root") != \
-        tower_pretrain.pretrained_dir(random_checkpoint_dir, SETTINGS, "root")
-
-
-def test_offsets_in_finer_units_keep_where_in_the_patch_the_gripper_is(random_checkpoint_dir):
-    """With offset_unit the head has as many offset classes as the finer unit needs, the stage
-    trains, and it keys its own cached init."""
+def test_gripper_state_and_finer_offsets_train_and_key_their_own_init(random_checkpoint_dir):
+    """gripper_state: held-out holding and opening-quarter accuracy over every token, beside the
+    share a token that always answers "not holding" gets. offset_unit: as many offset classes as the
+    finer unit needs, the same patch offsets as the coarse ones plus where in the patch the gripper
+    is. The stage trains with both, and each setting keys its own cached init."""
     import dataclasses
 
     params, meta = load_checkpoint(random_checkpoint_dir)
     tower = meta.model.dino or meta.model.siglip
-    unit = tower.patch_size // 2
-    settings = dataclasses.replace(SETTINGS, offset_unit=unit)
+    unit, per_side = tower.patch_size // 2, tower.image_size // tower.patch_size
+    settings = dataclasses.replace(SETTINGS, gripper_state=True, offset_unit=unit)
     _, metrics = tower_pretrain.pretrain_towers(params, meta.model, settings, progress=False, log=lambda _: None)
     assert metrics["final_loss"] < metrics["first_loss"]
-    assert 0.0 <= metrics["held_out_cell_accuracy"]["gripper_offset"] <= 1.0
-    per_side = tower.image_size // tower.patch_size
+    accuracy = dict(metrics["held_out_cell_accuracy"])
+    assert 0.0 <= accuracy.pop("gripper_offset_error_px") <= 2 * tower.image_size
+    assert {"holding", "opening_quarter", "holding_share", "gripper_offset"} <= set(accuracy)
+    assert all(0.0 <= v <= 1.0 for v in accuracy.values())
+    assert 0.0 < accuracy["holding_share"] < 1.0     # the held-out renders hold an object in some frames only
     assert tower_targets.offset_classes(tower.patch_size, per_side, unit) == 2 * (2 * per_side - 1)
-    # the finer offsets say the same patch offset as the coarse ones, and where in the patch the gripper is
     points = np.array([[3.0, 50.0], [30.0, 20.0]])
     fine = tower_targets.gripper_offsets(points, tower.patch_size, per_side, unit)
     coarse = tower_targets.gripper_offsets(points, tower.patch_size, per_side)
@@ -214,10 +197,12 @@ def test_offsets_in_finer_units_keep_where_in_the_patch_the_gripper_is(random_ch
     with pytest.raises(ValueError, match="must divide"):
         tower_targets.gripper_offsets(points, tower.patch_size, per_side, unit=tower.patch_size - 1)
     config = _config(random_checkpoint_dir, "root", steps=SETTINGS.steps)
-    config.tower_pretrain.offset_unit = unit
+    config.tower_pretrain.gripper_state, config.tower_pretrain.offset_unit = True, unit
     assert tower_pretrain.settings_from_config(config.tower_pretrain) == settings
-    assert tower_pretrain.pretrained_dir(random_checkpoint_dir, settings, "root") != \
-        tower_pretrain.pretrained_dir(random_checkpoint_dir, SETTINGS, "root")
+    keys = {tower_pretrain.pretrained_dir(random_checkpoint_dir, s, "root")
+            for s in (SETTINGS, settings, dataclasses.replace(SETTINGS, gripper_state=True),
+                      dataclasses.replace(SETTINGS, offset_unit=unit))}
+    assert len(keys) == 4
 
 
 def test_a_stop_request_ends_the_stage_within_a_step_and_caches_nothing(random_checkpoint_dir, tmp_path):
