@@ -65,9 +65,10 @@ def test_with_the_gripper_state_every_token_also_says_whether_it_holds(load_tool
     out = tmp_path / "aligned_state"
     assert load_tool("word_align_probe").main([
         "--init", str(random_checkpoint_dir), "--tokenizer", str(world_words_tokenizer), "--out", str(out),
-        "--frames", "24", "--steps", "60", "--batch", "8", "--learning_rate", "3e-3", "--gripper_state", "true"]) == 0
+        "--frames", "24", "--steps", "60", "--batch", "8", "--learning_rate", "3e-3", "--gripper_state", "true",
+        "--offset_unit", "7"]) == 0       # half the small model's 14-px patch
     record = json.loads((out / "word_align.json").read_text())
-    assert record["settings"]["gripper_state"] is True
+    assert record["settings"]["gripper_state"] is True and record["settings"]["offset_unit"] == 7
     before, after = record["before"], record["after"]
     assert {"holding", "opening_quarter"} <= set(after) and after["where_loss"] < before["where_loss"]
     assert after["word_loss"] < 0.5 * before["word_loss"]
