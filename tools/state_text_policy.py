@@ -42,6 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ecot_jax.sim.env import TabletopEnv  # noqa: E402
+from ecot_jax.training.language_stage import splice_after_bos  # noqa: E402
 from ecot_jax.sim.expert import Expert, noise_scale  # noqa: E402
 from ecot_jax.sim.splits import TRAIN_OBJECTS  # noqa: E402
 from ecot_jax.sim.tasks import make_suite, sample_task  # noqa: E402
@@ -180,16 +181,11 @@ class SceneRows:
             scene_ids = self.tokenizer([state_text(s) for s in states], add_special_tokens=False)["input_ids"]
         else:
             scene_ids = [[self.tokenizer.pad_token_id] * SLOTS] * len(states)
-        out = {"tokens": np.full((len(states), self.max_len), self.tokenizer.pad_token_id, np.int32),
-               "token_mask": np.zeros((len(states), self.max_len), bool),
-               "loss_mask": np.zeros((len(states), self.max_len), bool)}
         for r, ids in enumerate(scene_ids):
-            n = int(batch.token_mask[r].sum())
-            row = np.concatenate([batch.tokens[r, :1], ids, batch.tokens[r, 1:n]])
-            if len(row) > self.max_len:
-                raise ValueError(f"a row of {len(row)} tokens exceeds --max_len {self.max_len}: {state_text(states[r])[:80]!r}")
-            targets = np.concatenate([[False], np.zeros(len(ids), bool), batch.loss_mask[r, 1:n]])
-            out["tokens"][r, :len(row)], out["token_mask"][r, :len(row)], out["loss_mask"][r, :len(row)] = row, True, targets
+            length = len(ids) + int(batch.token_mask[r].sum())
+            if length > self.max_len:      # never cut: the row's action tokens would go first
+                raise ValueError(f"a row of {length} tokens exceeds --max_len {self.max_len}: {state_text(states[r])[:80]!r}")
+        out = splice_after_bos(batch, scene_ids, self.max_len, self.tokenizer.pad_token_id)
         if self.scene != "text":
             relative, offsets = self.scene == "tokens_relative", self.scene == "tokens_offsets"
             out["features"] = np.stack([state_features(s, t if relative else None, offsets) for s, t in zip(states, tasks)])

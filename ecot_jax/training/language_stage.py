@@ -78,12 +78,26 @@ def scene_rows(count: int, seed: int) -> list[tuple[str, list[tuple[str, str]]]]
 def token_rows(batcher, tokenizer, rows, max_len: int) -> dict[str, np.ndarray]:
     """`{"tokens", "token_mask", "loss_mask"}` [N, max_len]: each conversation as `TokenBatcher.vlm`
     formats it, with its scene's tokens spliced in after BOS (prompt tokens: never a target)."""
-    conversations = [turns for _, turns in rows]
-    batch = batcher.vlm(conversations)
+    batch = batcher.vlm([turns for _, turns in rows])
     scene_ids = tokenizer([text for text, _ in rows], add_special_tokens=False)["input_ids"]
-    out = {"tokens": np.full((len(rows), max_len), tokenizer.pad_token_id, np.int32),
-           "token_mask": np.zeros((len(rows), max_len), bool), "loss_mask": np.zeros((len(rows), max_len), bool)}
-    for r, ids in enumerate(scene_ids):
+    return splice_after_bos(batch, scene_ids, max_len, tokenizer.pad_token_id)
+
+
+def splice_after_bos(batch, prefix_ids, max_len: int, pad_id: int) -> dict[str, np.ndarray]:
+    """A `TokenBatch`'s rows with `prefix_ids[r]` inserted right after BOS, never a target, each row
+    cut at `max_len`: `{"tokens", "token_mask", "loss_mask"}` [N, max_len].
+
+    >>> from ecot_jax.text.batches import TokenBatch
+    >>> batch = TokenBatch(np.array([[1, 7, 8, 0]]), np.array([[1, 1, 1, 0]], bool),
+    ...                    np.array([[0, 0, 1, 0]], bool), np.zeros((1, 4), np.int8))
+    >>> out = splice_after_bos(batch, [[5, 6]], max_len=6, pad_id=0)
+    >>> out["tokens"].tolist(), out["loss_mask"].astype(int).tolist()
+    ([[1, 5, 6, 7, 8, 0]], [[0, 0, 0, 0, 1, 0]])
+    """
+    count = len(prefix_ids)
+    out = {"tokens": np.full((count, max_len), pad_id, np.int32),
+           "token_mask": np.zeros((count, max_len), bool), "loss_mask": np.zeros((count, max_len), bool)}
+    for r, ids in enumerate(prefix_ids):
         n = int(batch.token_mask[r].sum())
         row = np.concatenate([batch.tokens[r, :1], ids, batch.tokens[r, 1:n]])[:max_len]
         targets = np.concatenate([[False], np.zeros(len(ids), bool), batch.loss_mask[r, 1:n]])[:max_len]
